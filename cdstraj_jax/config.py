@@ -27,6 +27,8 @@ class DataConfig:
         base_hz: rate the tracks are resampled to before windowing; ``t0`` candidates are
             every ``t0_stride`` frames of this grid (10 Hz and stride 1: every NGSIM frame).
         t0_stride: stride between consecutive ``t0`` on the base grid.
+        eval_t0_stride: the stride of the val and test splits (``None``: ``t0_stride``), so a
+            cheap, strided training set can be scored on every frame as CS-LSTM scores.
         min_fut_len: fewest valid future frames a sample needs (shorter futures are masked).
         grid_lon_cells: longitudinal cells of the neighbour grid (13).
         grid_cell_m: longitudinal cell size, metres (15 ft = 4.572 m).
@@ -50,6 +52,7 @@ class DataConfig:
     fut_len: int = 25
     base_hz: float = 10.0
     t0_stride: int = 1
+    eval_t0_stride: int | None = None
     min_fut_len: int = 1
     grid_lon_cells: int = 13
     grid_cell_m: float = 4.572
@@ -210,6 +213,9 @@ class TrainConfig:
         early_stopping_patience: stop after this many validations without a new best
             (None: never).
         tensorboard: also write TensorBoard event files.
+        init_from: a training workdir whose best checkpoint's parameters start this run
+            (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
+            count start fresh. ``None``: parameters from ``seed``.
     """
 
     data_dir: str | None = None
@@ -238,6 +244,7 @@ class TrainConfig:
     best_metric: str = "val_rmse_mean_m"
     early_stopping_patience: int | None = None
     tensorboard: bool = True
+    init_from: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,6 +321,8 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> dict[str, tuple]:
 
 def _coerce(value: str, typ, key: str):
     origin = typing.get_origin(typ)
+    if set(typing.get_args(typ)) == {str, type(None)}:
+        return None if value.lower() in ("null", "none") else value
     if typ is bool:
         if value.lower() in ("1", "true", "yes"):
             return True

@@ -4,16 +4,56 @@ Brought in with the generic reader (``cdstraj convert tracks FILE --map ...``). 
 urban NGSIM arterials (Lankershim, Peachtree; CommonRoad scenes in ../shared/data) stand in
 for it. Urban traffic has no reliable lanes at intersections, so the neighbour grid and the
 lateral maneuver fall back to lateral offsets where lanes are unknown; the model and the
-training are those of ``configs/ngsim.py``, with the hashed 70/10/20 split by scene.
+training are those of ``configs/ngsim.py``. The split by scene is this fixed list (it is the
+hashed 70/10/20 split of ``DataConfig.split_seed = 0``, written out).
 """
 
 from cdstraj_jax.config import Config, DataConfig, TrainConfig
+
+URBAN_SPLIT = (
+    (
+        "test",
+        (
+            "USA_Lanker-1_13_T-1",
+            "USA_Lanker-1_16_T-1",
+            "USA_Lanker-1_8_T-1",
+            "USA_Lanker-2_12_T-1",
+            "USA_Lanker-2_19_T-1",
+            "USA_Peach-4_3_T-1",
+        ),
+    ),
+    ("val", ("USA_Lanker-1_17_T-1", "USA_Lanker-1_2_T-1", "USA_Lanker-2_15_T-1")),
+    (
+        "train",
+        (
+            "USA_Lanker-1_10_T-1",
+            "USA_Lanker-1_11_T-1",
+            "USA_Lanker-1_12_T-1",
+            "USA_Lanker-1_4_T-1",
+            "USA_Lanker-1_6_T-1",
+            "USA_Lanker-1_9_T-1",
+            "USA_Lanker-2_11_T-1",
+            "USA_Lanker-2_13_T-1",
+            "USA_Lanker-2_14_T-1",
+            "USA_Lanker-2_17_T-1",
+            "USA_Lanker-2_20_T-1",
+            "USA_Lanker-2_24_T-1",
+            "USA_Lanker-2_25_T-1",
+            "USA_Lanker-2_4_T-1",
+            "USA_Peach-1_1_T-1",
+            "USA_Peach-3_1_T-1",
+            "USA_Peach-3_2_T-1",
+            "USA_Peach-4_1_T-1",
+            "USA_Peach-4_4_T-1",
+        ),
+    ),
+)
 
 
 def get_config() -> Config:
     return Config(
         name="mocad",
-        data=DataConfig(t0_stride=2),
+        data=DataConfig(t0_stride=2, eval_t0_stride=1, split_scenes=URBAN_SPLIT),
         train=TrainConfig(
             batch_size=64,
             learning_rate=1e-3,
@@ -22,6 +62,7 @@ def get_config() -> Config:
             warmup_steps=200,
             mirror_prob=0.5,
             val_num_units=8,
+            checkpoint_every_steps=500,
             early_stopping_patience=3,
         ),
     )

@@ -4,8 +4,9 @@ Model: the full CDSTraj at the STDAN/BAT sizes (``ModelConfig()`` defaults: embe
 encoder LSTM 64, 4 heads of 48, decoder LSTM 128, context transformer d=128 × 2, noise
 estimator 3 × 256; diffusion 100 steps, linear 1e-4 → 5e-2, K = 20 at inference, DDIM-10).
 Training: Adam(W) at 1e-3 with batch 64 as CS-LSTM/STDAN; CS-LSTM's two stages (MSE, then
-NLL). The CommonRoad scenes last ~8 s, so the split is by scene with this fixed list, and a
-``t0`` every 0.2 s (every other NGSIM frame) keeps an epoch to a couple of minutes on 2 cores.
+NLL). The CommonRoad scenes last ~8 s, so the split is by scene with this fixed list. Training
+windows take a ``t0`` every 0.2 s (every other NGSIM frame), which keeps an epoch to a couple
+of minutes on 2 cores; validation and test windows take every 0.1 s frame, as CS-LSTM scores.
 
     cdstraj convert commonroad ../shared/data/commonroad-ngsim/us101 --out us101.parquet
     cdstraj windows us101.parquet --config configs/ngsim.py --out us101-samples
@@ -55,7 +56,7 @@ US101_SPLIT = (
 def get_config() -> Config:
     return Config(
         name="ngsim",
-        data=DataConfig(t0_stride=2, split_scenes=US101_SPLIT),
+        data=DataConfig(t0_stride=2, eval_t0_stride=1, split_scenes=US101_SPLIT),
         train=TrainConfig(
             batch_size=64,
             learning_rate=1e-3,

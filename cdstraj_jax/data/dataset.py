@@ -8,6 +8,7 @@ fixed-size lists of the flattened array; :data:`SAMPLE_ARRAYS` gives their shape
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -228,11 +229,14 @@ def write_samples(
         for rows in iter_scene_rows(tracks):
             scene = str(rows["scene"][0])
             grid = grid_scene(rows, cfg, source=source_paths[0] if source_paths else None)
-            samples = None if grid is None else _scene_samples(grid, cfg)
+            split = split_of[scene]
+            scfg = cfg
+            if split != "train" and cfg.eval_t0_stride is not None:
+                scfg = dataclasses.replace(cfg, t0_stride=cfg.eval_t0_stride)
+            samples = None if grid is None else _scene_samples(grid, scfg)
             if samples is None:
                 scenes_without_samples.append(scene)
                 continue
-            split = split_of[scene]
             writers[split].add(samples)
             stats[split].add(samples)
         for w in writers.values():

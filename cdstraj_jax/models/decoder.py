@@ -63,6 +63,8 @@ class ManeuverHeads(nnx.Module):
 class TrajectoryDecoder(nnx.Module):
     """CS-LSTM decoder: the condition vector fed at every future step, LSTM, linear to 5.
 
+    The last linear map starts near zero (see ``docs/architecture.md``, "Choices").
+
     Args:
         in_dim: width of the condition vector.
         hidden: LSTM width (128).
@@ -73,7 +75,12 @@ class TrajectoryDecoder(nnx.Module):
     def __init__(self, in_dim: int, hidden: int, fut_len: int, *, rngs: nnx.Rngs):
         self.fut_len = fut_len
         self.lstm = LSTM(in_dim, hidden, rngs=rngs)
-        self.out = nnx.Linear(hidden, 5, rngs=rngs)
+        # Near-zero (1e-2 of the usual variance, not exactly zero, so gradients still reach
+        # the LSTM) so that an untrained decoder predicts ``base`` (constant velocity with
+        # ``residual_to_cv``) with σ ≈ scale: on a few thousand windows, learning a correction
+        # to a good prior beats unlearning a random one.
+        init = nnx.initializers.variance_scaling(1e-2, "fan_in", "truncated_normal")
+        self.out = nnx.Linear(hidden, 5, kernel_init=init, rngs=rngs)
 
     def __call__(self, cond: jax.Array) -> jax.Array:
         """``cond [..., in_dim]`` → raw Gaussian parameters ``[..., F, 5]``."""

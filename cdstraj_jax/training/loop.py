@@ -171,6 +171,31 @@ def init_state(cfg: Config, optimizer: optax.GradientTransformation) -> TrainSta
     )
 
 
+def init_from_run(
+    state: TrainState, optimizer: optax.GradientTransformation, workdir: str
+) -> TrainState:
+    """``state`` with the parameters of ``workdir``'s best checkpoint and a fresh optimizer.
+
+    Raises:
+        InputError: ``workdir`` is not a run, or its parameters do not fit this model.
+    """
+    from cdstraj_jax.evaluation.evaluate import load_run
+
+    _, pre, _ = load_run(workdir)
+    want = jax.tree.map(lambda x: (x.shape, x.dtype), state.params.state)
+    got = jax.tree.map(lambda x: (x.shape, x.dtype), pre.state)
+    if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(
+        want
+    ) != jax.tree.leaves(got):
+        diff = config_diff(to_dict(pre.config.model), to_dict(state.params.config.model))
+        raise InputError(
+            workdir,
+            f"train.init_from: its parameters do not fit this model (model config differs: {diff})",
+        )
+    params = dataclasses.replace(state.params, state=pre.state)
+    return TrainState(step=state.step, params=params, opt_state=optimizer.init(params))
+
+
 def train_batch(ds: SampleDataset, cfg: Config, epoch: int, start_batch: int = 0):
     """The batches of one training epoch (with the deterministic mirror augmentation)."""
     tc = cfg.train
@@ -324,6 +349,8 @@ def train(
     total_steps = epochs * steps_per_epoch
     optimizer, mesh, steps = compiled_steps(cfg, total_steps, devices)
     state = init_state(cfg, optimizer)  # the structure to restore into, too
+    if tc.init_from is not None and not resume:
+        state = init_from_run(state, optimizer, tc.init_from)
     prepare_workdir(workdir, cfg, resume=resume)
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
     epoch, start_batch = 0, 0

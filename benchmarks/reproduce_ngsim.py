@@ -1,0 +1,396 @@
+"""The results tables on real data, one command: convert → windows → train → evaluate → docs.
+
+Usage:
+    python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
+        [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
+        [--studies mirror sumo] [--set KEY=VALUE ...] [--only MODEL ...]
+        [--write docs/results.md] [--render-only]
+
+For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban``:
+``configs/mocad.py`` on Lankershim + Peachtree) it converts the CommonRoad scenes of
+``../shared/data/commonroad-ngsim`` (or ``$CDSTRAJ_SHARED_DATA``), windows them with the
+config, then trains and evaluates, on the test split:
+
+* ``F-s<seed>``: the full model, once per ``--seeds`` (reported as mean ± std);
+* ``A-s0`` … ``E-s0``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`);
+* ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
+* ``sumo-pretrain`` + ``sumo-s0`` (``--studies sumo``): the full model pre-trained on the
+  bundled SUMO highway data, then fine-tuned on the data set (``train.init_from``);
+* the constant-velocity and constant-acceleration baselines.
+
+Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
+selection for free. Each finished run leaves ``<out>/<dataset>/<name>.json``; a rerun skips
+finished runs and resumes interrupted ones (``--resume``), so the job can be split over
+sessions. ``--render-only`` just rewrites the tables from the JSON files. The tables go
+between the ``reproduce_ngsim`` markers of ``--write`` with the commit, seeds and wall times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DATASETS = {
+    "us101": ("configs/ngsim.py", ("us101",)),
+    "urban": ("configs/mocad.py", ("lankershim", "peachtree")),
+}
+HORIZONS = ("1s", "2s", "3s", "4s", "5s")
+# Reported on the full NGSIM (the paper's Table 1); for scale only, not this data.
+REPORTED = {
+    "CS-LSTM (reported, full NGSIM)": (0.61, 1.27, 2.09, 3.10, 4.37),
+    "CDSTraj (reported, full NGSIM)": (0.36, 0.86, 1.36, 2.02, 2.85),
+}
+COMPONENTS = (
+    ("diffusion", "use_diffusion"),
+    ("temporal LSTM", "use_temporal_encoder"),
+    ("spatial attn", "use_spatial_encoder"),
+    ("ST fusion", "use_st_fusion"),
+    ("maneuver dec.", "use_maneuver_decoder"),
+)
+BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
+
+
+def shared_data() -> Path:
+    env = os.environ.get("CDSTRAJ_SHARED_DATA")
+    root = Path(env) if env else REPO.parent / "shared" / "data"
+    return root / "commonroad-ngsim"
+
+
+def commit() -> str:
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def experiments(args) -> list[tuple[str, dict]]:
+    """``(name, overrides)`` in the order they run (the most informative first)."""
+    out = [(f"F-s{s}", {"train.seed": s}) for s in args.seeds[:1]]
+    for m in args.ablations:
+        out += [(f"{m}-s{s}", {"ablation": m, "train.seed": s}) for s in args.ablation_seeds]
+    out += [(f"F-s{s}", {"train.seed": s}) for s in args.seeds[1:]]
+    if "mirror" in args.studies:
+        out.append(("nomirror-s0", {"train.mirror_prob": 0.0, "train.seed": 0}))
+    if "sumo" in args.studies:
+        out.append(("sumo-s0", {"train.seed": 0, "pretrain": "sumo-pretrain"}))
+    if args.only:
+        out = [e for e in out if e[0] in args.only]
+    return out
+
+
+def run_config(base, overrides: dict, extra_sets):
+    from cdstraj_jax.config import ablation, override
+
+    cfg = base
+    if "ablation" in overrides:
+        cfg = ablation(cfg, overrides["ablation"])
+    sets = [f"{k}={v}" for k, v in overrides.items() if k.startswith("train.")]
+    return override(cfg, sets + list(extra_sets))
+
+
+def prepare_data(name: str, out: Path, cfg) -> Path:
+    """Converts and windows one data set (cached); returns the sample directory."""
+    from cdstraj_jax.data.pipeline import convert, make_windows
+
+    out.mkdir(parents=True, exist_ok=True)
+    tracks, samples = out / "tracks.parquet", out / "samples"
+    t0 = time.perf_counter()
+    if not tracks.exists():
+        inputs = [str(shared_data() / d) for d in DATASETS[name][1]]
+        convert("commonroad", inputs, tracks)
+    if not samples.exists():
+        make_windows(tracks, samples, cfg.data)
+    print(f"[{name}] data ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    return samples
+
+
+def prepare_sumo(out: Path, cfg) -> Path:
+    """Windows the bundled SUMO highway tracks with ``cfg``'s windowing (hashed split)."""
+    from cdstraj_jax.data.bundled import bundled_tracks_path
+    from cdstraj_jax.data.pipeline import make_windows
+
+    samples = out / "sumo-samples"
+    if not samples.exists():
+        data = dataclasses.replace(cfg.data, split_scenes=None)
+        make_windows(bundled_tracks_path(), samples, data)
+    return samples
+
+
+def train_and_score(
+    name: str, cfg, workdir: Path, samples: Path, result_path: Path, meta, test_samples=None
+):
+    """Trains one run (resuming a partial one) and writes its best/last test metrics.
+
+    Args:
+        test_samples: the sample directory whose test split is scored (default ``samples``).
+    """
+    from cdstraj_jax.evaluation.evaluate import evaluate_run
+    from cdstraj_jax.training.loop import train
+
+    resume = (workdir / "checkpoints").exists()
+    t0 = time.perf_counter()
+    summary = train(cfg, str(workdir), str(samples), resume=resume, progress=False)
+    train_s = time.perf_counter() - t0
+    if summary["status"] != "done":
+        sys.exit(f"{name}: training {summary['status']}; rerun to resume")
+    t1 = time.perf_counter()
+    test_samples = samples if test_samples is None else test_samples
+    scores = {w: evaluate_run(workdir, test_samples, "test", which=w) for w in ("best", "last")}
+    record = {
+        "name": name,
+        **meta,
+        "train_s": train_s,
+        "resumed": resume,
+        "eval_s": time.perf_counter() - t1,
+        "summary": summary,
+        "test": scores,
+    }
+    result_path.write_text(json.dumps(record, indent=1, default=str))
+    print(f"[{name}] {train_s:.0f} s, test RMSE {fmt_row(scores['best'])}", flush=True)
+
+
+def fmt_row(result: dict) -> str:
+    return " / ".join(f"{result['rmse_m'][h]:.2f}" for h in HORIZONS)
+
+
+def run_dataset(name: str, args, meta) -> None:
+    from cdstraj_jax.config import load_config, override, to_dict
+    from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.evaluation.evaluate import evaluate_baseline
+
+    cfg_path, _ = DATASETS[name]
+    base = load_config(str(REPO / cfg_path), args.set)
+    out = Path(args.out) / name
+    samples = prepare_data(name, out, base)
+    for b in ("cv", "ca"):
+        path = out / f"{b}.json"
+        if not path.exists():
+            r = evaluate_baseline(b, SampleDataset(samples), base, "test")
+            path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
+    for run_name, overrides in experiments(args):
+        result_path = out / f"{run_name}.json"
+        if result_path.exists():
+            continue
+        cfg = run_config(base, overrides, [])
+        if "pretrain" in overrides:
+            pre_dir = out / "runs" / overrides["pretrain"]
+            pre_samples = prepare_sumo(out, base)
+            if not (out / f"{overrides['pretrain']}.json").exists():
+                pre_cfg = override(cfg, ["train.early_stopping_patience=null"])
+                pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
+                train_and_score(
+                    overrides["pretrain"],
+                    pre_cfg,
+                    pre_dir,
+                    pre_samples,
+                    out / f"{overrides['pretrain']}.json",
+                    {**meta, "config": to_dict(pre_cfg), "data": "bundled SUMO"},
+                    test_samples=samples,
+                )
+            cfg = override(cfg, [f"train.init_from={pre_dir}"])
+        rec_meta = {**meta, "overrides": overrides, "config": to_dict(cfg)}
+        train_and_score(run_name, cfg, out / "runs" / run_name, samples, result_path, rec_meta)
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering.
+# --------------------------------------------------------------------------------------------
+
+
+def load_results(out: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
+
+
+def rmse(rec: dict, which: str = "best") -> np.ndarray:
+    r = rec["test"][which]["rmse_m"]
+    return np.array([np.nan if r[h] is None else r[h] for h in HORIZONS])
+
+
+def cells(v) -> str:
+    return " | ".join("–" if np.isnan(x) else f"{x:.2f}" for x in v)
+
+
+def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, list]:
+    recs = [r for n, r in res.items() if n.startswith(prefix) and n[len(prefix) :].isdigit()]
+    vals = np.array([key(r) for r in recs])
+    return vals.mean(0), vals.std(0), sorted(r["config"]["train"]["seed"] for r in recs)
+
+
+def render_dataset(name: str, res: dict) -> list[str]:
+    if not res:
+        return [f"### {name}: not run yet", ""]
+    any_rec = next(iter(res.values()))
+    cv = res.get("cv")
+    lines = []
+    sizes = cv["test"]["best"] if cv else None
+    title = {"us101": "NGSIM US-101", "urban": "Urban NGSIM (Lankershim + Peachtree)"}[name]
+    lines += [f"### {title}", ""]
+    if sizes:
+        counts = " / ".join(str(sizes["valid_points_by_horizon"][h]) for h in HORIZONS)
+        lines += [
+            f"Test split: {sizes['samples']} windows; {counts} have a true position at "
+            "1 / 2 / 3 / 4 / 5 s. RMSE in metres, CS-LSTM protocol (the mean of the most "
+            "probable maneuver's mode), best checkpoint on validation.",
+            "",
+        ]
+    lines += [
+        "| model | 1 s | 2 s | 3 s | 4 s | 5 s | NLL (nats) | runs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for b, label in (("cv", "constant velocity"), ("ca", "constant acceleration")):
+        if b in res:
+            lines.append(f"| {label} | {cells(rmse(res[b]))} | – | – |")
+    for label, v in REPORTED.items():
+        lines.append(f"| *{label}* | {cells(np.array(v))} | – | – |")
+    if any(n.startswith("F-s") for n in res):
+        m, s, seeds = seed_stats(res, "F-s", rmse)
+        nll_m, nll_s, _ = seed_stats(res, "F-s", lambda r: r["test"]["best"]["nll"])
+        row = " | ".join(f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True))
+        lines.append(
+            f"| **CDSTraj (this code)** | {row} | {nll_m:.2f} ± {nll_s:.2f} | "
+            f"{len(seeds)} (seeds {', '.join(map(str, seeds))}) |"
+        )
+        if cv:
+            gain = 100 * (1 - m / rmse(cv))
+            lines += [
+                "",
+                "Gain over constant velocity (mean over seeds): "
+                + ", ".join(f"{h[:-1]} s {g:+.1f} %" for h, g in zip(HORIZONS, gain, strict=True))
+                + ".",
+            ]
+    lines.append("")
+    ab = [n for n in sorted(res) if n[:1] in "ABCDE" and n[1:3] == "-s"]
+    if ab or any(n.startswith("F-s") for n in res):
+        lines += [
+            "Ablations (the paper's Table; one seed each unless stated; ✓ = component present):",
+            "",
+            "| model | "
+            + " | ".join(c for c, _ in COMPONENTS)
+            + " | 1 s | 2 s | 3 s | 4 s | 5 s | NLL |",
+            "|---|" + "---|" * (len(COMPONENTS) + 6),
+        ]
+        rows = ab + (["F-s0"] if "F-s0" in res else [])
+        for n in rows:
+            r = res[n]
+            mc = r["config"]["model"]
+            marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
+            nll = r["test"]["best"]["nll"]
+            lines.append(f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} |")
+        lines.append("")
+    extra = [n for n in ("nomirror-s0", "sumo-pretrain", "sumo-s0") if n in res]
+    if extra or any(n.startswith("F-s") for n in res):
+        lines += [
+            "Training recipe (seed 0; the full model's last checkpoint shows what early "
+            "stopping / best-checkpoint selection on validation buys):",
+            "",
+            "| variant | 1 s | 2 s | 3 s | 4 s | 5 s | NLL | train (s) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        labels = {
+            "F-s0": "full recipe (mirroring, best checkpoint)",
+            "nomirror-s0": "without mirroring",
+            "sumo-pretrain": "SUMO pre-training only (never sees this data)",
+            "sumo-s0": "SUMO pre-training, then fine-tuning",
+        }
+        for n in ["F-s0", *extra]:
+            if n not in res:
+                continue
+            r = res[n]
+            nll = r["test"]["best"]["nll"]
+            lines.append(f"| {labels[n]} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |")
+            if n == "F-s0":
+                r_last = r["test"]["last"]
+                lines.append(
+                    f"| full recipe, last checkpoint (step {r_last['checkpoint']['step']}) | "
+                    f"{cells(rmse(r, 'last'))} | {r_last['nll']:.2f} | – |"
+                )
+        lines.append("")
+    runs = [r for n, r in res.items() if "train_s" in r]
+    if runs:
+        total = sum(r["train_s"] + r.get("eval_s", 0) for r in runs)
+        commits = sorted({r["commit"] for r in runs})
+        lines += [
+            f"{len(runs)} trainings, {total / 60:.0f} min of training + evaluation in all; "
+            f"commit(s) {', '.join(f'`{c}`' for c in commits)}; "
+            f"{any_rec['machine']}.",
+            "",
+        ]
+    return lines
+
+
+def render(out: Path, argv: list[str]) -> str:
+    lines = [
+        BEGIN,
+        "",
+        "Generated by `python benchmarks/reproduce_ngsim.py` from the cached runs under "
+        f"`{out}` (last invocation: `{' '.join(argv) or '(defaults)'}`); edit the script, not "
+        "these tables.",
+        "",
+    ]
+    for name in DATASETS:
+        lines += render_dataset(name, load_results(out / name))
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def write_doc(path: Path, text: str) -> None:
+    from cdstraj_jax.io import atomic_path
+
+    doc = path.read_text() if path.exists() else "# Results\n\n"
+    if BEGIN in doc and END in doc:
+        head, rest = doc.split(BEGIN, 1)
+        doc = head + text + rest.split(END, 1)[1]
+    else:
+        doc = doc.rstrip() + "\n\n" + text + "\n"
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(doc)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/reproduce")
+    p.add_argument("--dataset", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--ablations", nargs="*", default=list("ABCDE"))
+    p.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--studies", nargs="*", default=["mirror", "sumo"])
+    p.add_argument("--only", nargs="*", help="run only these names (e.g. F-s0 A-s0)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
+    p.add_argument("--render-only", action="store_true")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    if not args.render_only:
+        meta = {
+            "commit": commit(),
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+            "date": time.strftime("%Y-%m-%d"),
+        }
+        for name in args.dataset:
+            run_dataset(name, args, meta)
+    write_doc(Path(args.write), render(out, argv))
+    print(f"wrote {args.write}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,244 @@
+"""The schedule study: accuracy against wall time for noise schedules × reverse samplers.
+
+Usage:
+    python benchmarks/schedules.py [--out runs/reproduce/us101] [--base F-s0]
+        [--schedules linear cosine sigmoid] [--samplers ddpm:100 ddim:50 ddim:20 ddim:10 ddim:5]
+        [--finetune-epochs 2] [--plugin my_schedules.py] [--write docs/results.md]
+        [--plot docs/figures/schedules.png]
+
+Protocol. The denoiser ``ε_θ(x, δ, C)`` is conditioned on the step index, so a model trained
+under one β schedule cannot simply be sampled under another. Each schedule's model is
+therefore the trained full model (``<out>/runs/<base>``, from
+``benchmarks/reproduce_ngsim.py``) fine-tuned for ``--finetune-epochs`` NLL epochs under that
+schedule (``train.init_from``; the linear schedule gets the same fine-tuning, so every row has
+the same training budget). Each fine-tuned model is then scored with every sampler on the
+test windows that have a true position at 5 s (the only windows RMSE at 5 s counts, which
+keeps DDPM-100 affordable on 2 cores): RMSE at 5 s of the target, minADE/minFDE of the
+diffusion's neighbour futures (K units), and the wall time per 1,000 windows (after one
+compiled warm-up batch).
+
+Adding a schedule or a sampler: register it in a Python file with
+:func:`cdstraj_jax.diffusion.register_beta_schedule` or
+:func:`cdstraj_jax.diffusion.register_sampler`, pass the file with ``--plugin`` and its name
+with ``--schedules`` / ``--samplers name:steps``, and rerun this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+BEGIN, END = "<!-- schedules:begin -->", "<!-- schedules:end -->"
+
+
+class FullFutureSplit:
+    """The windows of one split that have a true position at the last future frame."""
+
+    def __init__(self, ds, split: str):
+        arrays = ds.load(split)
+        keep = arrays["fut_mask"][:, -1].astype(bool)
+        self.arrays = {k: v[keep] for k, v in arrays.items()}
+        self.num = int(keep.sum())
+
+    def batches(self, split, batch_size, *, shuffle=False, pad=True, **_):
+        del split, shuffle
+        for i in range(0, self.num, batch_size):
+            batch = {k: v[i : i + batch_size] for k, v in self.arrays.items()}
+            n = len(batch["fut"])
+            batch["sample_mask"] = np.arange(batch_size if pad else n) < n
+            if pad and n < batch_size:
+                batch = {
+                    k: (
+                        v
+                        if k == "sample_mask"
+                        else np.concatenate([v, np.zeros((batch_size - n, *v.shape[1:]), v.dtype)])
+                    )
+                    for k, v in batch.items()
+                }
+            yield batch
+
+
+def finetune(out: Path, base: str, schedule: str, epochs: int, lr: float) -> Path:
+    """``<out>/schedules/<schedule>``: the base run fine-tuned under ``schedule`` (cached)."""
+    from cdstraj_jax.config import from_dict, override
+    from cdstraj_jax.training.loop import train
+
+    base_dir = out / "runs" / base
+    workdir = out / "schedules" / schedule
+    if (workdir / "done.json").exists():
+        return workdir
+    cfg = from_dict(json.loads((base_dir / "config.json").read_text()))
+    cfg = override(
+        cfg,
+        [
+            f"diffusion.schedule={schedule}",
+            f"train.init_from={base_dir}",
+            "train.mse_epochs=0",
+            f"train.nll_epochs={epochs}",
+            f"train.learning_rate={lr}",
+            "train.warmup_steps=20",
+            "train.early_stopping_patience=null",
+        ],
+    )
+    t0 = time.perf_counter()
+    summary = train(
+        cfg,
+        str(workdir),
+        str(out / "samples"),
+        resume=(workdir / "checkpoints").exists(),
+        progress=False,
+    )
+    if summary["status"] != "done":
+        sys.exit(f"fine-tuning {schedule}: {summary['status']}; rerun to resume")
+    (workdir / "done.json").write_text(
+        json.dumps({"train_s": time.perf_counter() - t0, "summary": summary}, default=str)
+    )
+    return workdir
+
+
+def score(workdir: Path, data: FullFutureSplit, method: str, steps: int, seed: int) -> dict:
+    import jax
+
+    from cdstraj_jax.evaluation.evaluate import evaluate_params, load_run
+
+    cfg, params, _ = load_run(workdir, which="last")
+    kw = dict(method=method, num_inference_steps=steps, batch_size=cfg.train.eval_batch_size)
+    key = jax.random.key(seed)
+    evaluate_params(params, data, cfg, "test", key, max_batches=1, **kw)  # compile
+    t0 = time.perf_counter()
+    r = evaluate_params(params, data, cfg, "test", key, **kw)
+    seconds = time.perf_counter() - t0
+    return {
+        "rmse_5s_m": r["rmse_5s_m"],
+        "nbr_min_ade_m": r.get("nbr_min_ade_m"),
+        "nbr_min_fde_m": r.get("nbr_min_fde_m"),
+        "seconds": seconds,
+        "s_per_1000": 1000 * seconds / data.num,
+        "num_units": cfg.diffusion.num_units,
+    }
+
+
+def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> str:
+    lines = [
+        BEGIN,
+        "",
+        f"Written by `python benchmarks/schedules.py {' '.join(argv)}` (generated). "
+        f"{meta['windows']} test windows with a true 5 s position; K = {rows[0]['num_units']} "
+        f"units; each schedule's model is `{meta['base']}` fine-tuned {meta['epochs']} epochs "
+        f"under it; commit `{meta['commit']}`, {meta['machine']}.",
+        "",
+        "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
+        "| s / 1000 windows |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['schedule']} | {r['method']} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
+            f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
+        )
+    if plot:
+        path = Path(plot).resolve()
+        docs = REPO / "docs"
+        rel = path.relative_to(docs).as_posix() if path.is_relative_to(docs) else str(path)
+        lines += ["", f"![schedule study]({rel})"]
+    lines += ["", END]
+    return "\n".join(lines)
+
+
+def plot_rows(rows: list[dict], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    for sched in dict.fromkeys(r["schedule"] for r in rows):
+        rs = sorted((r for r in rows if r["schedule"] == sched), key=lambda r: r["s_per_1000"])
+        x = [r["s_per_1000"] for r in rs]
+        for ax, key in zip(axes, ("rmse_5s_m", "nbr_min_fde_m"), strict=True):
+            ax.plot(x, [r[key] for r in rs], marker="o", label=sched)
+            for r in rs:
+                ax.annotate(f"{r['method']}{r['steps']}", (r["s_per_1000"], r[key]), fontsize=7)
+    axes[0].set_ylabel("target RMSE at 5 s (m)")
+    axes[1].set_ylabel("neighbour minFDE (m)")
+    for ax in axes:
+        ax.set_xlabel("wall time per 1,000 windows (s)")
+        ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/reproduce/us101")
+    p.add_argument("--base", default="F-s0")
+    p.add_argument("--schedules", nargs="+", default=["linear", "cosine", "sigmoid"])
+    p.add_argument(
+        "--samplers", nargs="+", default=["ddpm:100", "ddim:50", "ddim:20", "ddim:10", "ddim:5"]
+    )
+    p.add_argument("--finetune-epochs", type=int, default=2)
+    p.add_argument("--finetune-lr", type=float, default=3e-4)
+    p.add_argument("--plugin", action="append", default=[], help="a .py file to import first")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
+    p.add_argument("--plot", default=str(REPO / "docs" / "figures" / "schedules.png"))
+    args = p.parse_args(argv)
+    for i, f in enumerate(args.plugin):
+        spec = importlib.util.spec_from_file_location(f"cdstraj_plugin_{i}", f)
+        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from reproduce_ngsim import commit, write_doc
+
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    out = Path(args.out)
+    data = FullFutureSplit(SampleDataset(out / "samples"), "test")
+    cache = out / "schedules" / "results.jsonl"
+    done = {}
+    if cache.exists():
+        for line in cache.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["schedule"], r["method"], r["steps"])] = r
+    rows = []
+    for sched in args.schedules:
+        workdir = finetune(out, args.base, sched, args.finetune_epochs, args.finetune_lr)
+        for spec in args.samplers:
+            method, steps = spec.split(":")
+            k = (sched, method, int(steps))
+            if k not in done:
+                r = {"schedule": sched, "method": method, "steps": int(steps)}
+                r |= score(workdir, data, method, int(steps), args.seed)
+                with cache.open("a") as f:
+                    f.write(json.dumps(r) + "\n")
+                done[k] = r
+                print(json.dumps(r), flush=True)
+            rows.append(done[k])
+    import os
+    import platform
+
+    meta = {
+        "windows": data.num,
+        "base": args.base,
+        "epochs": args.finetune_epochs,
+        "commit": commit(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+    }
+    if args.plot:
+        plot_rows(rows, args.plot)
+    write_doc(Path(args.write), render(rows, meta, argv, args.plot))
+    print(f"wrote {args.write}")
+
+
+if __name__ == "__main__":
+    main()
