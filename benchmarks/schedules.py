@@ -15,7 +15,10 @@ the same training budget). Each fine-tuned model is then scored with every sampl
 test windows that have a true position at 5 s (the only windows RMSE at 5 s counts, which
 keeps DDPM-100 affordable on 2 cores): RMSE at 5 s of the target, minADE/minFDE of the
 diffusion's neighbour futures (K units), and the wall time per 1,000 windows (after one
-compiled warm-up batch).
+compiled warm-up batch). Every model samples with ``x̂_0`` clipped to ``±--clip-x0``
+(``diffusion.clip_x0``, default 5 units = 25 m of residual): the cosine schedule's
+``ᾱ_Γ ≈ 10⁻⁵`` amplifies any error of ``ε̂`` at the noisiest step by ~300×, and unclipped it
+sends units thousands of metres away (``--clip-x0 none`` shows it).
 
 Adding a schedule or a sampler: register it in a Python file with
 :func:`cdstraj_jax.diffusion.register_beta_schedule` or
@@ -65,7 +68,9 @@ class FullFutureSplit:
             yield batch
 
 
-def finetune(out: Path, base: str, schedule: str, epochs: int, lr: float) -> Path:
+def finetune(
+    out: Path, base: str, schedule: str, epochs: int, lr: float, clip: float | None
+) -> Path:
     """``<out>/schedules/<schedule>``: the base run fine-tuned under ``schedule`` (cached)."""
     from cdstraj_jax.config import from_dict, override
     from cdstraj_jax.training.loop import train
@@ -79,6 +84,7 @@ def finetune(out: Path, base: str, schedule: str, epochs: int, lr: float) -> Pat
         cfg,
         [
             f"diffusion.schedule={schedule}",
+            f"diffusion.clip_x0={'null' if clip is None else clip}",
             f"train.init_from={base_dir}",
             "train.mse_epochs=0",
             f"train.nll_epochs={epochs}",
@@ -132,7 +138,8 @@ def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> s
         f"Written by `python benchmarks/schedules.py {' '.join(argv)}` (generated). "
         f"{meta['windows']} test windows with a true 5 s position; K = {rows[0]['num_units']} "
         f"units; each schedule's model is `{meta['base']}` fine-tuned {meta['epochs']} epochs "
-        f"under it; commit `{meta['commit']}`, {meta['machine']}.",
+        f"under it, x̂₀ clipped to ±{meta['clip']} diffusion units (`diffusion.clip_x0`); "
+        f"commit `{meta['commit']}`, {meta['machine']}.",
         "",
         "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
         "| s / 1000 windows |",
@@ -189,6 +196,12 @@ def main(argv=None):
     )
     p.add_argument("--finetune-epochs", type=int, default=2)
     p.add_argument("--finetune-lr", type=float, default=3e-4)
+    p.add_argument(
+        "--clip-x0",
+        type=lambda v: None if v.lower() in ("none", "null") else float(v),
+        default=5.0,
+        help="diffusion.clip_x0 of every fine-tuned model (diffusion units; 'none': exact)",
+    )
     p.add_argument("--plugin", action="append", default=[], help="a .py file to import first")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
@@ -212,7 +225,9 @@ def main(argv=None):
             done[(r["schedule"], r["method"], r["steps"])] = r
     rows = []
     for sched in args.schedules:
-        workdir = finetune(out, args.base, sched, args.finetune_epochs, args.finetune_lr)
+        workdir = finetune(
+            out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
+        )
         for spec in args.samplers:
             method, steps = spec.split(":")
             k = (sched, method, int(steps))
@@ -231,6 +246,7 @@ def main(argv=None):
         "windows": data.num,
         "base": args.base,
         "epochs": args.finetune_epochs,
+        "clip": args.clip_x0,
         "commit": commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
     }

@@ -164,6 +164,9 @@ class DiffusionConfig:
         sampler_steps: reverse steps of ``sampler`` (DDIM may skip; DDPM runs all
             ``num_steps``); ``None`` runs all ``num_steps``.
         eta: DDIM stochasticity (0: deterministic).
+        clip_x0: the reverse step's implied ``x̂_0`` is clipped to ``±clip_x0`` (diffusion units,
+            i.e. ``scale_m`` metres) at every step (:func:`cdstraj_jax.diffusion.clip_denoised`);
+            ``None``: no clip, the exact sampler.
     """
 
     schedule: str = "linear"
@@ -177,6 +180,7 @@ class DiffusionConfig:
     sampler: str = "ddim"
     sampler_steps: int | None = 10
     eta: float = 0.0
+    clip_x0: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)

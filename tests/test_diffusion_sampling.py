@@ -12,6 +12,7 @@ import pytest
 from cdstraj_jax.diffusion import (
     SAMPLERS,
     Sampler,
+    clip_denoised,
     inference_timesteps,
     make_schedule,
     register_sampler,
@@ -398,3 +399,50 @@ def test_sampler_noise_uses_unrolled_hash_on_cpu():
         lambda x, t, c: 0.1 * x, sched, jax.random.key(1), (3,), num_samples=2, predraw_noise=True
     )
     chex.assert_trees_all_close(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["ddpm", "ddim"])
+def test_clip_denoised_is_exact_where_it_does_not_bind(method):
+    # The data lie within ±4 (MU ± 3.2 s at most), so a bound of 50 never binds before the
+    # last steps' x̂_0 — the clipped sampler gives the same samples (same key) to float error.
+    sched = make_schedule("linear", 100)
+    eps = gaussian_eps(sched)
+    kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
+    plain = sample(eps, sched, jax.random.key(3), MU.shape, **kw)
+    clipped = sample(clip_denoised(eps, sched, 50.0), sched, jax.random.key(3), MU.shape, **kw)
+    chex.assert_trees_all_close(clipped, plain, atol=2e-4, rtol=1e-4)
+
+
+def test_clip_denoised_bounds_a_bad_estimator():
+    # ε̂ = 0 implies x̂_0 = x_t / √ᾱ_t, which the cosine schedule's tiny ᾱ_Γ blows up by
+    # ~10²; deterministic DDIM returns x̂_0 at its last step, so the clip bounds the output.
+    sched = make_schedule("cosine", 100)
+
+    def zero_eps(x, t, context):
+        return jnp.zeros_like(x)
+
+    kw = dict(num_samples=256, method="ddim", num_inference_steps=10)
+    wild = sample(zero_eps, sched, jax.random.key(4), MU.shape, **kw)
+    tame = sample(clip_denoised(zero_eps, sched, 3.0), sched, jax.random.key(4), MU.shape, **kw)
+    assert float(jnp.max(jnp.abs(wild))) > 30.0
+    assert float(jnp.max(jnp.abs(tame))) <= 3.0 + 1e-5
+    assert bool(jnp.all(jnp.isfinite(tame)))
+
+
+def test_clip_denoised_pytree_does_not_retrace():
+    sched = make_schedule("linear", 50)
+    f = jax.jit(
+        lambda e, k: sample(
+            e, sched, k, MU.shape, num_samples=2, method="ddim", num_inference_steps=5
+        )
+    )
+    traces = []
+
+    def eps_fn(w, x, t, context):
+        traces.append(1)
+        return w * x
+
+    for w in (0.1, 0.2):
+        e = clip_denoised(jax.tree_util.Partial(eps_fn, jnp.float32(w)), sched, 2.0)
+        jax.block_until_ready(f(e, jax.random.key(0)))
+    assert len(traces) == 1

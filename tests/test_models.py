@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -466,3 +467,33 @@ def test_config_sections_and_overrides():
     with pytest.raises(Exception, match="unknown ablation"):
         ablation(Config(), "Z")
     hash(Config())  # static metadata of Params: must be hashable
+
+
+def test_clip_x0_bounds_the_units(tiny_params, batch):
+    """``diffusion.clip_x0``: DDIM's last step returns the clipped ``x̂_0``, so every unit lies
+    within ``clip · scale_m`` metres of its neighbour's constant-velocity extrapolation; a clip
+    that never binds changes nothing."""
+    bound = 0.05
+
+    def with_clip(c):
+        cfg = dataclasses.replace(
+            TINY, diffusion=dataclasses.replace(TINY.diffusion, clip_x0=c, sampler="ddim")
+        )
+        return dataclasses.replace(tiny_params, config=cfg)
+
+    key = jax.random.key(0)
+    plain = run(with_clip(None), batch, key)
+    loose = run(with_clip(1e6), batch, key)
+    tight = run(with_clip(bound), batch, key)
+    chex.assert_trees_all_close(loose.nbr_units, plain.nbr_units, atol=1e-4)
+    units = np.asarray(tight.nbr_units)  # [B, N, K, F, 2] metres
+    centre = np.median(units, axis=2, keepdims=True)
+    have = np.abs(units).sum(axis=(2, 3, 4)) > 0
+    spread = np.abs(units - centre)[have]
+    assert spread.max() <= 2 * bound * TINY.diffusion.scale_m + 1e-4
+    assert (
+        np.abs(
+            np.asarray(plain.nbr_units) - np.median(np.asarray(plain.nbr_units), 2, keepdims=True)
+        )[have].max()
+        > spread.max()
+    )

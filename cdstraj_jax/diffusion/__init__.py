@@ -4,7 +4,14 @@ Everything here is a pure function of arrays, independent of the model; see
 ``docs/architecture.md`` ("Diffusion core") for the mapping from the paper's equations to code.
 """
 
-from cdstraj_jax.diffusion.process import eps_loss, extract, posterior, predict_x0, q_sample
+from cdstraj_jax.diffusion.process import (
+    clip_denoised,
+    eps_loss,
+    extract,
+    posterior,
+    predict_x0,
+    q_sample,
+)
 from cdstraj_jax.diffusion.sampling import (
     SAMPLERS,
     Sampler,
@@ -34,6 +41,7 @@ __all__ = [
     "Sampler",
     "Schedule",
     "affine_update",
+    "clip_denoised",
     "cosine_betas",
     "ddim_sampler",
     "ddpm_sampler",

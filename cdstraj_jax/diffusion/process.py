@@ -8,6 +8,7 @@ All functions are pure and shape-polymorphic. A timestep argument ``t`` is an in
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -72,6 +73,40 @@ def predict_x0(schedule: Schedule, x_t: jax.Array, t: jax.Array, eps: jax.Array)
     a = extract(schedule.sqrt_alpha_bars, t, x_t.ndim)
     s = extract(schedule.sqrt_one_minus_alpha_bars, t, x_t.ndim)
     return (x_t - s * eps) / a
+
+
+@dataclasses.dataclass(frozen=True)
+class _ClippedEps:
+    bound: float
+
+    def __call__(self, eps_fn, schedule, x_t, t, context):
+        eps = eps_fn(x_t, t, context)
+        a = extract(schedule.sqrt_alpha_bars, t, x_t.ndim)
+        s = extract(schedule.sqrt_one_minus_alpha_bars, t, x_t.ndim)
+        x0 = jnp.clip((x_t - s * eps) / a, -self.bound, self.bound)
+        return (x_t - a * x0) / s
+
+
+def clip_denoised(eps_fn: Callable, schedule: Schedule, bound: float) -> Callable:
+    """``eps_fn`` whose implied ``x̂_0`` is clipped to ``[−bound, bound]`` (DDPM's clip_denoised).
+
+    With ``x̂_0 = clip((x_t − √(1 − ᾱ_t) ε̂)/√ᾱ_t)`` the returned noise estimate is
+    ``ε̃ = (x_t − √ᾱ_t x̂_0)/√(1 − ᾱ_t)``, so any ε-based sampler (DDPM, DDIM, a registered one)
+    takes its step from the clipped ``x̂_0``. Where the clip does not bind, ``ε̃ = ε̂`` and the
+    sampler stays exact. It tames schedules whose ``ᾱ`` at the noisiest step is tiny (cosine:
+    ``1/√ᾱ_Γ`` amplifies every error of ``ε̂`` there by ~10²).
+
+    Args:
+        eps_fn: ``eps_fn(x_t, t, context) -> ε̂`` (a function or a PyTree such as
+            ``jax.tree_util.Partial``).
+        schedule: the schedule the sampler runs.
+        bound: the clip, in the units of ``x_0``.
+
+    Returns:
+        A ``jax.tree_util.Partial`` with the same call signature (a PyTree, so the sampler's
+        jit cache still hits across calls).
+    """
+    return jax.tree_util.Partial(_ClippedEps(float(bound)), eps_fn, schedule)
 
 
 def posterior(

@@ -319,6 +319,8 @@ class CDSTraj(nnx.Module):
             ctx_sel = jax.lax.stop_gradient(ctx_sel)
         # eps_fn as a PyTree (static graph, traced state): the sampler's jit cache hits.
         eps_fn = jax.tree_util.Partial(_DenoiserFn(gd), st)
+        if dc.clip_x0 is not None:
+            eps_fn = diffusion.clip_denoised(eps_fn, schedule, dc.clip_x0)
         prep = nnx.merge(gd, st).prepare(ctx_sel)  # hoisted out of the reverse scan, [B, M, ·]
 
         # One key per (sample, neighbour): the neighbour's noise follows its id, not its slot.
