@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from cdstraj_jax.config import DataConfig
@@ -120,3 +121,25 @@ def test_failed_windowing_leaves_nothing(tmp_path):
 def test_not_a_sample_dir(tmp_path):
     with pytest.raises(InputError, match="not a sample directory"):
         SampleDataset(tmp_path)
+
+
+def test_eval_t0_stride_applies_to_val_and_test_only(tmp_path):
+    tracks = scenes()
+    split = (
+        ("train", ("scene0", "scene1")),
+        ("val", ("scene2",)),
+        ("test", ("scene3",)),
+    )
+    base = dataclasses.replace(CFG, t0_stride=2, split_scenes=split)
+    dense = dataclasses.replace(base, t0_stride=1)
+    mixed = dataclasses.replace(base, eval_t0_stride=1)
+    counts = {}
+    for name, cfg in (("base", base), ("dense", dense), ("mixed", mixed)):
+        write_samples(tracks, tmp_path / name, cfg)
+        ds = SampleDataset(tmp_path / name)
+        counts[name] = {s: ds.num_samples(s) for s in ("train", "val", "test")}
+    assert counts["mixed"]["train"] == counts["base"]["train"]
+    assert counts["mixed"]["val"] == counts["dense"]["val"] > counts["base"]["val"]
+    assert counts["mixed"]["test"] == counts["dense"]["test"] > counts["base"]["test"]
+    t0 = SampleDataset(tmp_path / "mixed").load("test")["t0"]
+    assert set(np.diff(np.unique(t0)).round(3)) == {0.1}  # every 10 Hz frame

@@ -247,3 +247,22 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path, samples):
     ck = Checkpointer(tmp_path / "w")
     assert ck.latest_step() == summary["step"]
     ck.close()
+
+
+def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
+    pre = tmp_path / "pre"
+    loop.train(CFG, pre, samples, progress=False, stop_after_steps=3)
+    pre_state, _ = restore_last(pre, CFG)
+    cfg = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, seed=1, init_from=str(pre)))
+    optimizer = loop.compiled_steps(cfg, 1, tuple(jax.devices()))[0]
+    fresh = loop.init_state(cfg, optimizer)
+    started = loop.init_from_run(fresh, optimizer, str(pre))
+    chex.assert_trees_all_close(leaves(started), leaves(pre_state), atol=0, rtol=0)
+    assert int(started.step) == 0
+    diff = jax.tree.map(lambda x, y: float(np.abs(x - y).max()), leaves(started), leaves(fresh))
+    assert max(jax.tree.leaves(diff)) > 1e-3
+    # Another model shape: a one-line error naming the run, and no workdir is created.
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder_dim=24))
+    with pytest.raises(InputError, match="init_from.*encoder_dim"):
+        loop.train(other, tmp_path / "new", samples, progress=False)
+    assert not (tmp_path / "new").exists()
