@@ -15,7 +15,8 @@ config, then trains and evaluates, on the test split:
 * ``A-s0`` … ``E-s0``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`);
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
 * ``sumo-pretrain`` + ``sumo-s0`` (``--studies sumo``): the full model pre-trained on the
-  bundled SUMO highway data, then fine-tuned on the data set (``train.init_from``);
+  bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over ~17k windows), then fine-tuned on
+  the data set with the config's whole schedule (``train.init_from``);
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
@@ -195,7 +196,15 @@ def run_dataset(name: str, args, meta) -> None:
             pre_dir = out / "runs" / overrides["pretrain"]
             pre_samples = prepare_sumo(out, base)
             if not (out / f"{overrides['pretrain']}.json").exists():
-                pre_cfg = override(cfg, ["train.early_stopping_patience=null"])
+                mse_e, nll_e = args.pretrain_epochs
+                pre_cfg = override(
+                    cfg,
+                    [
+                        "train.early_stopping_patience=null",
+                        f"train.mse_epochs={mse_e}",
+                        f"train.nll_epochs={nll_e}",
+                    ],
+                )
                 pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
                 train_and_score(
                     overrides["pretrain"],
@@ -374,6 +383,14 @@ def main(argv=None):
     p.add_argument("--ablations", nargs="*", default=list("ABCDE"))
     p.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--studies", nargs="*", default=["mirror", "sumo"])
+    p.add_argument(
+        "--pretrain-epochs",
+        nargs=2,
+        type=int,
+        default=[1, 1],
+        metavar=("MSE", "NLL"),
+        help="epochs of the SUMO pre-training stages (the fine-tuning runs the config's)",
+    )
     p.add_argument("--only", nargs="*", help="run only these names (e.g. F-s0 A-s0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
