@@ -15,8 +15,9 @@ config, then trains and evaluates, on the test split:
 * ``A-s0`` … ``E-s0``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`);
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
 * ``sumo-pretrain`` + ``sumo-s0`` (``--studies sumo``): the full model pre-trained on the
-  bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over ~17k windows), then fine-tuned on
-  the data set with the config's whole schedule (``train.init_from``);
+  bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
+  ~17k training windows), then fine-tuned on the data set with the config's whole schedule
+  (``train.init_from``);
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
