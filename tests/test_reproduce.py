@@ -1,0 +1,160 @@
+"""The results scripts: benchmarks/reproduce_ngsim.py and benchmarks/schedules.py."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import REPO
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+import reproduce_ngsim  # noqa: E402
+import schedules  # noqa: E402
+
+# A tiny model and a sparse windowing: the whole pipeline in about a minute on 2 cores.
+TINY_SETS = [
+    "data.t0_stride=20",
+    "data.eval_t0_stride=10",
+    "train.mse_epochs=1",
+    "train.nll_epochs=1",
+    "model.embed_dim=8",
+    "model.encoder_dim=16",
+    "model.num_heads=2",
+    "model.head_dim=8",
+    "model.decoder_dim=16",
+    "model.context_dim=16",
+    "model.context_layers=1",
+    "model.context_ffn_dim=32",
+    "model.denoiser_hidden=[32]",
+    "model.omega_dim=16",
+    "diffusion.max_neighbours=4",
+    "diffusion.train_units=2",
+    "diffusion.num_units=4",
+    "diffusion.sampler_steps=3",
+    "train.val_num_units=2",
+    "train.tensorboard=false",
+]
+
+
+def fake_record(name, rmse, *, seed=0, nll=2.0, model=None):
+    model = model or {k: True for _, k in reproduce_ngsim.COMPONENTS}
+    result = {
+        "rmse_m": dict(zip(reproduce_ngsim.HORIZONS, rmse, strict=True)),
+        "nll": nll,
+        "samples": 100,
+        "valid_points_by_horizon": dict.fromkeys(reproduce_ngsim.HORIZONS, 10),
+        "checkpoint": {"which": "last", "step": 7},
+    }
+    return {
+        "name": name,
+        "commit": "abc1234",
+        "machine": "test machine",
+        "train_s": 60.0,
+        "eval_s": 5.0,
+        "config": {"train": {"seed": seed}, "model": model},
+        "test": {"best": result, "last": result},
+    }
+
+
+def test_render_reports_seed_mean_std_gain_and_ablations():
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
+        "F-s1": fake_record("F-s1", [0.7, 1.2, 2.2, 3.2, 7.0], seed=1),
+        "A-s0": fake_record(
+            "A-s0",
+            [0.9, 1.9, 2.9, 3.9, 7.5],
+            model={k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS},
+        ),
+    }
+    del res["cv"]["train_s"]
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "| constant velocity | 1.00 | 2.00 | 3.00 | 4.00 | 8.00 |" in text
+    # mean ± population std over the two seeds
+    assert "0.60 ± 0.10 | 1.10 ± 0.10 | 2.10 ± 0.10 | 3.10 ± 0.10 | 6.00 ± 1.00" in text
+    assert "2 (seeds 0, 1)" in text
+    assert "5 s +25.0 %" in text  # 1 − 6/8
+    assert "| A (A-s0) | – | ✓ | ✓ | ✓ | ✓ | 0.90 |" in text
+    assert "3 trainings" in text and "`abc1234`" in text
+
+
+def test_write_doc_replaces_only_between_markers(tmp_path):
+    doc = tmp_path / "results.md"
+    doc.write_text(
+        "# Results\n\nintro\n\n<!-- reproduce_ngsim:begin -->\nold\n"
+        "<!-- reproduce_ngsim:end -->\n\n## After\n"
+    )
+    new = f"{reproduce_ngsim.BEGIN}\nnew table\n{reproduce_ngsim.END}"
+    reproduce_ngsim.write_doc(doc, new)
+    reproduce_ngsim.write_doc(doc, new)  # idempotent
+    text = doc.read_text()
+    assert "old" not in text and text.count("new table") == 1
+    assert text.startswith("# Results\n\nintro\n") and text.endswith("## After\n")
+
+
+@pytest.mark.slow
+def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
+    out, doc = tmp_path / "out", tmp_path / "results.md"
+    sets = [a for s in TINY_SETS for a in ("--set", s)]
+    args = ["--out", str(out), "--dataset", "us101", "--seeds", "0", "--ablations", "A"]
+    reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
+    us = out / "us101"
+    recs = {p.stem: json.loads(p.read_text()) for p in us.glob("*.json")}
+    assert set(recs) == {"cv", "ca", "F-s0", "A-s0"}
+    assert recs["A-s0"]["config"]["model"]["use_diffusion"] is False
+    assert recs["F-s0"]["config"]["data"]["t0_stride"] == 20
+    for r in ("F-s0", "A-s0"):
+        rmse = [recs[r]["test"]["best"]["rmse_m"][h] for h in reproduce_ngsim.HORIZONS]
+        assert all(np.isfinite(rmse)) and rmse == sorted(rmse)  # errors grow with horizon
+    text = doc.read_text()
+    assert "### NGSIM US-101" in text and "| A (A-s0) |" in text
+    # A rerun finds every run cached and trains nothing.
+    before = {p: p.stat().st_mtime for p in us.glob("*.json")}
+    reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
+    assert {p: p.stat().st_mtime for p in us.glob("*.json")} == before
+
+    schedules.main(
+        [
+            "--out",
+            str(us),
+            "--schedules",
+            "cosine",
+            "--samplers",
+            "ddim:2",
+            "--finetune-epochs",
+            "1",
+            "--write",
+            str(doc),
+            "--plot",
+            str(tmp_path / "sched.png"),
+        ]
+    )
+    rows = [json.loads(x) for x in (us / "schedules" / "results.jsonl").read_text().splitlines()]
+    assert [(r["schedule"], r["method"], r["steps"]) for r in rows] == [("cosine", "ddim", 2)]
+    assert np.isfinite(rows[0]["rmse_5s_m"]) and rows[0]["seconds"] > 0
+    # the clip (5 units = 25 m by default) keeps the cosine units near their neighbours
+    assert rows[0]["nbr_min_fde_m"] < 60.0
+    cfg = json.loads((us / "schedules" / "cosine" / "config.json").read_text())
+    assert cfg["diffusion"]["schedule"] == "cosine" and cfg["diffusion"]["clip_x0"] == 5.0
+    assert cfg["train"]["init_from"].endswith("F-s0")
+    assert "| cosine | ddim | 2 |" in doc.read_text()
+    assert (tmp_path / "sched.png").stat().st_size > 1000
+
+
+def test_full_future_split_keeps_only_windows_with_a_5s_truth():
+    class Fake:
+        def load(self, split):
+            fut_mask = np.zeros((5, 25), bool)
+            fut_mask[[0, 3], :] = True
+            fut_mask[1, :10] = True
+            return {"fut_mask": fut_mask, "fut": np.arange(5)[:, None, None] * np.ones((5, 25, 2))}
+
+    data = schedules.FullFutureSplit(Fake(), "test")
+    assert data.num == 2
+    (batch,) = data.batches("test", 4)
+    np.testing.assert_array_equal(batch["sample_mask"], [True, True, False, False])
+    np.testing.assert_array_equal(batch["fut"][:2, 0, 0], [0.0, 3.0])
+    assert batch["fut"].shape == (4, 25, 2) and not batch["fut_mask"][2:].any()
