@@ -31,6 +31,8 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -239,9 +241,6 @@ def main(argv=None):
                 done[k] = r
                 print(json.dumps(r), flush=True)
             rows.append(done[k])
-    import os
-    import platform
-
     meta = {
         "windows": data.num,
         "base": args.base,
