@@ -274,17 +274,26 @@ def render_dataset(name: str, res: dict) -> list[str]:
     if any(n.startswith("F-s") for n in res):
         m, s, seeds = seed_stats(res, "F-s", rmse)
         nll_m, nll_s, _ = seed_stats(res, "F-s", lambda r: r["test"]["best"]["nll"])
-        row = " | ".join(f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True))
+        if len(seeds) > 1:
+            row = " | ".join(
+                "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True)
+            )
+            nll = f"{nll_m:.2f} ± {nll_s:.2f}"
+        else:
+            row, nll = cells(m), f"{nll_m:.2f}"
         lines.append(
-            f"| **CDSTraj (this code)** | {row} | {nll_m:.2f} ± {nll_s:.2f} | "
-            f"{len(seeds)} (seeds {', '.join(map(str, seeds))}) |"
+            f"| **CDSTraj (this code)** | {row} | {nll} | "
+            f"{len(seeds)} (seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}) |"
         )
         if cv:
             gain = 100 * (1 - m / rmse(cv))
             lines += [
                 "",
                 "Gain over constant velocity (mean over seeds): "
-                + ", ".join(f"{h[:-1]} s {g:+.1f} %" for h, g in zip(HORIZONS, gain, strict=True))
+                + ", ".join(
+                    f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
+                    for h, g in zip(HORIZONS, gain, strict=True)
+                )
                 + ".",
             ]
     lines.append("")
@@ -295,8 +304,8 @@ def render_dataset(name: str, res: dict) -> list[str]:
             "",
             "| model | "
             + " | ".join(c for c, _ in COMPONENTS)
-            + " | 1 s | 2 s | 3 s | 4 s | 5 s | NLL |",
-            "|---|" + "---|" * (len(COMPONENTS) + 6),
+            + " | 1 s | 2 s | 3 s | 4 s | 5 s | NLL | train (s) |",
+            "|---|" + "---|" * (len(COMPONENTS) + 7),
         ]
         rows = ab + (["F-s0"] if "F-s0" in res else [])
         for n in rows:
@@ -304,7 +313,9 @@ def render_dataset(name: str, res: dict) -> list[str]:
             mc = r["config"]["model"]
             marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
             nll = r["test"]["best"]["nll"]
-            lines.append(f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} |")
+            lines.append(
+                f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |"
+            )
         lines.append("")
     extra = [n for n in ("nomirror-s0", "sumo-pretrain", "sumo-s0") if n in res]
     if extra or any(n.startswith("F-s") for n in res):
