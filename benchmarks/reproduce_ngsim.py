@@ -148,12 +148,20 @@ def train_and_score(
     from cdstraj_jax.evaluation.evaluate import evaluate_run
     from cdstraj_jax.training.loop import train
 
-    resume = (workdir / "checkpoints").exists()
-    t0 = time.perf_counter()
-    summary = train(cfg, str(workdir), str(samples), resume=resume, progress=False)
-    train_s = time.perf_counter() - t0
-    if summary["status"] != "done":
-        sys.exit(f"{name}: training {summary['status']}; rerun to resume")
+    finished = workdir / "trained.json"
+    if finished.exists():  # trained (e.g. stopped early) but not yet scored
+        done = json.loads(finished.read_text())
+        summary, train_s, resume = done["summary"], done["train_s"], done["resumed"]
+    else:
+        resume = (workdir / "checkpoints").exists()
+        t0 = time.perf_counter()
+        summary = train(cfg, str(workdir), str(samples), resume=resume, progress=False)
+        train_s = time.perf_counter() - t0
+        if summary["status"] not in ("done", "early_stopped"):
+            sys.exit(f"{name}: training {summary['status']}; rerun to resume")
+        finished.write_text(
+            json.dumps({"summary": summary, "train_s": train_s, "resumed": resume}, default=str)
+        )
     t1 = time.perf_counter()
     test_samples = samples if test_samples is None else test_samples
     scores = {w: evaluate_run(workdir, test_samples, "test", which=w) for w in ("best", "last")}
@@ -171,7 +179,8 @@ def train_and_score(
 
 
 def fmt_row(result: dict) -> str:
-    return " / ".join(f"{result['rmse_m'][h]:.2f}" for h in HORIZONS)
+    r = result["rmse_m"]
+    return " / ".join("–" if r[h] is None else f"{r[h]:.2f}" for h in HORIZONS)
 
 
 def run_dataset(name: str, args, meta) -> None:
