@@ -180,6 +180,8 @@ def plot_rows(rows: list[dict], path: str) -> None:
     for ax in axes:
         ax.set_xlabel("wall time per 1,000 windows (s)")
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.grid(alpha=0.3)
         ax.legend()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
