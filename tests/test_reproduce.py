@@ -158,3 +158,29 @@ def test_full_future_split_keeps_only_windows_with_a_5s_truth():
     np.testing.assert_array_equal(batch["sample_mask"], [True, True, False, False])
     np.testing.assert_array_equal(batch["fut"][:2, 0, 0], [0.0, 3.0])
     assert batch["fut"].shape == (4, 25, 2) and not batch["fut_mask"][2:].any()
+
+
+def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch):
+    from cdstraj_jax.evaluation import evaluate
+    from cdstraj_jax.training import loop
+
+    calls = []
+
+    def fake_train(cfg, workdir, data, *, resume, progress):
+        calls.append(resume)
+        (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+        return {"status": "early_stopped", "step": 5}
+
+    def fake_eval(workdir, data, split, *, which):
+        return {"rmse_m": dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0), "which": which}
+
+    monkeypatch.setattr(loop, "train", fake_train)
+    monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
+    result = tmp_path / "F-s0.json"
+    args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
+    reproduce_ngsim.train_and_score(*args)
+    assert calls == [False] and json.loads(result.read_text())["summary"]["step"] == 5
+    result.unlink()  # as if the session ended between training and scoring
+    reproduce_ngsim.train_and_score(*args)
+    assert calls == [False]  # not resumed past its early stop
+    assert json.loads(result.read_text())["test"]["last"]["which"] == "last"
