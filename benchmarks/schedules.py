@@ -141,7 +141,7 @@ def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> s
         f"{meta['windows']} test windows with a true 5 s position; K = {rows[0]['num_units']} "
         f"units; each schedule's model is `{meta['base']}` fine-tuned {meta['epochs']} epochs "
         f"under it, x̂₀ clipped to ±{meta['clip']} diffusion units (`diffusion.clip_x0`); "
-        f"commit `{meta['commit']}`, {meta['machine']}.",
+        f"scored at commit `{meta['commit']}`, {meta['machine']}.",
         "",
         "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
         "| s / 1000 windows |",
@@ -236,7 +236,7 @@ def main(argv=None):
             method, steps = spec.split(":")
             k = (sched, method, int(steps))
             if k not in done:
-                r = {"schedule": sched, "method": method, "steps": int(steps)}
+                r = {"schedule": sched, "method": method, "steps": int(steps), "commit": commit()}
                 r |= score(workdir, data, method, int(steps), args.seed)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
@@ -248,7 +248,7 @@ def main(argv=None):
         "base": args.base,
         "epochs": args.finetune_epochs,
         "clip": args.clip_x0,
-        "commit": commit(),
+        "commit": ", ".join(sorted({r.get("commit", "unrecorded") for r in rows})),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
     }
     if args.plot:
