@@ -100,14 +100,15 @@ def experiments(args) -> list[tuple[str, dict]]:
     return out
 
 
-def run_config(base, overrides: dict, extra_sets):
+def run_config(base, overrides: dict):
+    """``base`` with a run's ablation letter and ``train.*`` overrides applied."""
     from cdstraj_jax.config import ablation, override
 
     cfg = base
     if "ablation" in overrides:
         cfg = ablation(cfg, overrides["ablation"])
     sets = [f"{k}={v}" for k, v in overrides.items() if k.startswith("train.")]
-    return override(cfg, sets + list(extra_sets))
+    return override(cfg, sets)
 
 
 def prepare_data(name: str, out: Path, cfg) -> Path:
@@ -202,7 +203,7 @@ def run_dataset(name: str, args, meta) -> None:
         result_path = out / f"{run_name}.json"
         if result_path.exists():
             continue
-        cfg = run_config(base, overrides, [])
+        cfg = run_config(base, overrides)
         if "pretrain" in overrides:
             pre_dir = out / "runs" / overrides["pretrain"]
             pre_samples = prepare_sumo(out, base)

@@ -8,7 +8,10 @@ training are those of ``configs/ngsim.py``. The split by scene is this fixed lis
 hashed 70/10/20 split of ``DataConfig.split_seed = 0``, written out).
 """
 
-from cdstraj_jax.config import Config, DataConfig, TrainConfig
+import dataclasses
+from pathlib import Path
+
+from cdstraj_jax.config import Config, DataConfig, load_config
 
 URBAN_SPLIT = (
     (
@@ -51,18 +54,10 @@ URBAN_SPLIT = (
 
 
 def get_config() -> Config:
-    return Config(
+    # The model and training are configs/ngsim.py's, read from there so they cannot drift.
+    ngsim = load_config(Path(__file__).with_name("ngsim.py"))
+    return dataclasses.replace(
+        ngsim,
         name="mocad",
         data=DataConfig(t0_stride=2, eval_t0_stride=1, split_scenes=URBAN_SPLIT),
-        train=TrainConfig(
-            batch_size=64,
-            learning_rate=1e-3,
-            mse_epochs=3,
-            nll_epochs=5,
-            warmup_steps=200,
-            mirror_prob=0.5,
-            val_num_units=8,
-            checkpoint_every_steps=500,
-            early_stopping_patience=3,
-        ),
     )
