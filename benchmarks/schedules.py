@@ -111,12 +111,12 @@ def finetune(
     return workdir
 
 
-def score(workdir: Path, data: FullFutureSplit, method: str, steps: int, seed: int) -> dict:
+def score(cfg, params, data: FullFutureSplit, method: str, steps: int, seed: int) -> dict:
+    """One sampler's metrics and wall time for a fine-tuned model's ``(cfg, params)``."""
     import jax
 
-    from cdstraj_jax.evaluation.evaluate import evaluate_params, load_run
+    from cdstraj_jax.evaluation.evaluate import evaluate_params
 
-    cfg, params, _ = load_run(workdir, which="last")
     kw = dict(method=method, num_inference_steps=steps, batch_size=cfg.train.eval_batch_size)
     key = jax.random.key(seed)
     evaluate_params(params, data, cfg, "test", key, max_batches=1, **kw)  # compile
@@ -218,6 +218,7 @@ def main(argv=None):
     from reproduce_ngsim import commit, write_doc
 
     from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.evaluation.evaluate import load_run
 
     out = Path(args.out)
     data = FullFutureSplit(SampleDataset(out / "samples"), "test")
@@ -228,16 +229,20 @@ def main(argv=None):
             r = json.loads(line)
             done[(r["schedule"], r["method"], r["steps"])] = r
     rows = []
+    head = commit()
     for sched in args.schedules:
         workdir = finetune(
             out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
         )
+        run = None  # (cfg, params), restored once per schedule and only if a row is missing
         for spec in args.samplers:
             method, steps = spec.split(":")
             k = (sched, method, int(steps))
             if k not in done:
-                r = {"schedule": sched, "method": method, "steps": int(steps), "commit": commit()}
-                r |= score(workdir, data, method, int(steps), args.seed)
+                if run is None:
+                    run = load_run(workdir, which="last")[:2]
+                r = {"schedule": sched, "method": method, "steps": int(steps), "commit": head}
+                r |= score(*run, data, method, int(steps), args.seed)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
                 done[k] = r
