@@ -385,12 +385,22 @@ def render(out: Path, argv: list[str]) -> str:
 
 
 def write_doc(path: Path, text: str) -> None:
+    """Replaces the generated block of ``path`` whose markers ``text`` starts and ends with.
+
+    ``text`` is ``<!-- NAME:begin -->`` … ``<!-- NAME:end -->``; each script owns one NAME,
+    so the reproduce tables and the schedule study never overwrite each other. Without that
+    block in ``path``, ``text`` is appended.
+    """
     from cdstraj_jax.io import atomic_path
 
+    lines = text.strip().splitlines()
+    begin, end = lines[0], lines[-1]
+    if not (begin.endswith(":begin -->") and end.endswith(":end -->")):
+        raise ValueError("generated text must start and end with its begin/end markers")
     doc = path.read_text() if path.exists() else "# Results\n\n"
-    if BEGIN in doc and END in doc:
-        head, rest = doc.split(BEGIN, 1)
-        doc = head + text + rest.split(END, 1)[1]
+    if begin in doc and end in doc:
+        head, rest = doc.split(begin, 1)
+        doc = head + text + rest.split(end, 1)[1]
     else:
         doc = doc.rstrip() + "\n\n" + text + "\n"
     with atomic_path(path) as tmp:

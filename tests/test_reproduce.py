@@ -184,3 +184,21 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     reproduce_ngsim.train_and_score(*args)
     assert calls == [False]  # not resumed past its early stop
     assert json.loads(result.read_text())["test"]["last"]["which"] == "last"
+
+
+def test_write_doc_keeps_each_scripts_block_in_its_own_place(tmp_path):
+    doc = tmp_path / "results.md"
+    doc.write_text(
+        f"# R\n\n## Real\n\n{reproduce_ngsim.BEGIN}\n{reproduce_ngsim.END}\n\n"
+        f"## Schedules\n\n{schedules.BEGIN}\n{schedules.END}\n"
+    )
+    for i in range(2):
+        reproduce_ngsim.write_doc(
+            doc, f"{reproduce_ngsim.BEGIN}\ntables {i}\n{reproduce_ngsim.END}"
+        )
+        reproduce_ngsim.write_doc(doc, f"{schedules.BEGIN}\nstudy {i}\n{schedules.END}")
+    text = doc.read_text()
+    assert text == (
+        f"# R\n\n## Real\n\n{reproduce_ngsim.BEGIN}\ntables 1\n{reproduce_ngsim.END}\n\n"
+        f"## Schedules\n\n{schedules.BEGIN}\nstudy 1\n{schedules.END}\n"
+    )
