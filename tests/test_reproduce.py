@@ -140,7 +140,10 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
     cfg = json.loads((us / "schedules" / "cosine" / "config.json").read_text())
     assert cfg["diffusion"]["schedule"] == "cosine" and cfg["diffusion"]["clip_x0"] == 5.0
     assert cfg["train"]["init_from"].endswith("F-s0")
-    assert "| cosine | ddim | 2 |" in doc.read_text()
+    text = doc.read_text()
+    assert "| cosine | ddim | 2 |" in text
+    assert "### NGSIM US-101" in text  # the study did not overwrite the reproduce tables
+    assert text.index(reproduce_ngsim.END) < text.index(schedules.BEGIN)
     assert (tmp_path / "sched.png").stat().st_size > 1000
 
 
