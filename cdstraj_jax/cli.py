@@ -95,6 +95,7 @@ def cmd_evaluate(args):
         method=args.method,
         num_inference_steps=args.inference_steps,
         seed=args.seed,
+        point=args.point,
     )
     if args.json:
         print(json.dumps(result))
@@ -213,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--samples", type=int, help="K diffusion units per neighbour")
     e.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
     e.add_argument("--inference-steps", type=int, help="reverse steps")
+    e.add_argument(
+        "--point",
+        default="mode",
+        choices=("mode", "mean"),
+        help="RMSE of the most probable mode (the paper's protocol) or of the mixture mean",
+    )
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
 

@@ -116,3 +116,39 @@ def test_plot_writes_pngs(run, capsys, tmp_path):
 def test_evaluate_refuses_a_foreign_workdir(tmp_path, run, capsys):
     assert main(["evaluate", "--workdir", str(tmp_path), "--data", str(run / "samples")]) == 2
     assert "not a training workdir" in capsys.readouterr().err
+
+
+def test_mixture_mean_weights_modes_by_probability():
+    from types import SimpleNamespace
+
+    from cdstraj_jax.evaluation.evaluate import best_mode, mixture_mean
+
+    mu = np.zeros((2, 3, 4, 2), np.float32)
+    mu[:, 0] = 1.0
+    mu[:, 1] = -2.0
+    mu[:, 2, :, 1] = 6.0
+    probs = np.array([[0.5, 0.25, 0.25], [0.1, 0.1, 0.8]])
+    out = SimpleNamespace(mode_log_probs=np.log(probs), mu=mu)
+    want = np.einsum("bm,bmfd->bfd", probs, mu)
+    np.testing.assert_allclose(mixture_mean(out), want, atol=1e-6)
+    np.testing.assert_allclose(want[0, 0], [0.0, 1.5], atol=1e-6)
+    # The most probable mode is a different point wherever the mixture is not one-hot.
+    np.testing.assert_allclose(best_mode(out)[1], mu[1, 2])
+    assert not np.allclose(best_mode(out), mixture_mean(out))
+
+
+def test_evaluate_point_mean_differs_from_mode(run, capsys):
+    args = ["evaluate", "--workdir", str(run / "run"), "--data", str(run / "samples"), "--json"]
+    assert main(args) == 0
+    mode = json.loads(capsys.readouterr().out)
+    assert main([*args, "--point", "mean"]) == 0
+    mean = json.loads(capsys.readouterr().out)
+    assert mode["point"] == "mode" and mean["point"] == "mean"
+    assert mean["samples"] == mode["samples"]
+    # Same network, same samples: the NLL does not depend on the point prediction.
+    assert mean["nll"] == pytest.approx(mode["nll"], rel=1e-6)
+    assert all(np.isfinite(v) for v in mean["rmse_m"].values())
+    assert mean["rmse_m"] != mode["rmse_m"]
+    with pytest.raises(SystemExit) as e:
+        main([*args, "--point", "median"])
+    assert e.value.code == 2

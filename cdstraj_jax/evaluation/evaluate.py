@@ -1,8 +1,11 @@
 """Evaluation of a trained model or a physics baseline on a split of a sample directory.
 
-The prediction that RMSE, ADE and FDE score is the mean of the most probable maneuver's mode
-(``argmax_m P(lat) P(lon)``), as in the CS-LSTM / STDAN tables; NLL is the per-step mixture
-over all modes (:mod:`cdstraj_jax.evaluation.metrics`).
+The prediction that RMSE, ADE and FDE score is, by default (``point="mode"``), the mean of the
+most probable maneuver's mode (``argmax_m P(lat) P(lon)``), as in the CS-LSTM / STDAN tables.
+``point="mean"`` scores the mixture mean ``Σ_m P(m) μ_m`` instead: the point that minimises the
+expected squared error under the predicted distribution, so the RMSE-optimal choice when the
+maneuver is uncertain (it is not the paper's protocol; tables say which one they use). NLL is
+the per-step mixture over all modes (:mod:`cdstraj_jax.evaluation.metrics`) either way.
 """
 
 from __future__ import annotations
@@ -37,6 +40,17 @@ def best_mode(outputs: model.Outputs) -> np.ndarray:
     return np.asarray(outputs.mu)[np.arange(len(m)), m]
 
 
+def mixture_mean(outputs: model.Outputs) -> np.ndarray:
+    """``[B, F, 2]`` ``Σ_m P(m) μ_m``, the mean of the predicted mixture (metres)."""
+    w = np.exp(np.asarray(outputs.mode_log_probs, np.float64))  # [B, M]
+    w = w / w.sum(-1, keepdims=True)
+    return np.einsum("bm,bmfd->bfd", w, np.asarray(outputs.mu, np.float64)).astype(np.float32)
+
+
+POINTS = {"mode": best_mode, "mean": mixture_mean}
+"""The point predictions RMSE/ADE/FDE can score (``point=``)."""
+
+
 def evaluate_params(
     params,
     ds: SampleDataset,
@@ -50,6 +64,7 @@ def evaluate_params(
     batch_size: int | None = None,
     max_batches: int | None = None,
     nested: bool = False,
+    point: str = "mode",
 ) -> dict:
     """Metrics of the model on ``split``.
 
@@ -58,7 +73,13 @@ def evaluate_params(
         num_samples, method, num_inference_steps: the diffusion's K, sampler and steps.
         nested: the full nested result (:meth:`MetricAccumulator.result`); otherwise a flat
             dict for logging (``rmse_1s_m`` … ``rmse_5s_m``, ``rmse_mean_m``, ``nll``, ...).
+        point: the point prediction scored by RMSE/ADE/FDE, a key of :data:`POINTS`.
+
+    Raises:
+        InputError: an unknown ``point``.
     """
+    if point not in POINTS:
+        raise InputError(None, f"--point {point}: unknown (known: {', '.join(POINTS)})")
     bs = batch_size or cfg.train.eval_batch_size
     acc = MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz)
     for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
@@ -79,7 +100,7 @@ def evaluate_params(
             lat_pred = np.asarray(jnp.argmax(out.lat_log_probs, -1))
             lon_pred = np.asarray(jnp.argmax(out.lon_log_probs, -1))
         acc.add(
-            pred=best_mode(out),
+            pred=POINTS[point](out),
             fut=batch["fut"],
             fut_mask=batch["fut_mask"],
             sample_mask=batch["sample_mask"],
@@ -175,8 +196,12 @@ def evaluate_run(
     method: str | None = None,
     num_inference_steps: int | None = None,
     seed: int = 0,
+    point: str = "mode",
 ) -> dict:
-    """What ``cdstraj evaluate`` prints: metrics of a run (or a baseline) on ``split``."""
+    """What ``cdstraj evaluate`` prints: metrics of a run (or a baseline) on ``split``.
+
+    ``point`` picks the model's point prediction (:data:`POINTS`); baselines have one.
+    """
     ds = SampleDataset(data_dir)
     if baseline is not None:
         cfg = Config()
@@ -197,10 +222,12 @@ def evaluate_run(
         num_samples=num_samples,
         method=method,
         num_inference_steps=num_inference_steps,
+        point=point,
     )
     return {
         **result,
         "model": cfg.name,
+        "point": point,
         "checkpoint": {"which": which, "step": step},
         "split": split,
     }
