@@ -4,7 +4,7 @@ Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
         [--studies mirror sumo] [--set KEY=VALUE ...] [--only MODEL ...]
-        [--write docs/results.md] [--render-only]
+        [--write docs/results.md] [--render-only] [--block NAME]
 
 For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban``:
 ``configs/mocad.py`` on Lankershim + Peachtree) it converts the CommonRoad scenes of
@@ -21,10 +21,13 @@ config, then trains and evaluates, on the test split:
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
-selection for free. Each finished run leaves ``<out>/<dataset>/<name>.json``; a rerun skips
-finished runs and resumes interrupted ones (``--resume``), so the job can be split over
-sessions. ``--render-only`` just rewrites the tables from the JSON files. The tables go
-between the ``reproduce_ngsim`` markers of ``--write`` with the commit, seeds and wall times.
+selection for free, and the best one once more at its mixture mean (``--point mean``) beside
+the paper's most probable mode. Each finished run leaves ``<out>/<dataset>/<name>.json``; a
+rerun skips finished runs and resumes interrupted ones from their checkpoints, so the job can
+be split over sessions. ``--render-only`` just rewrites the tables from the JSON files. The
+tables go between the ``reproduce_ngsim`` markers of ``--write`` with the commit, seeds and
+wall times; ``--block NAME`` writes them between ``reproduce_ngsim_NAME`` markers instead, so a
+recipe study (``--set`` overrides, its own ``--out``) sits beside the main tables.
 """
 
 from __future__ import annotations
@@ -167,6 +170,9 @@ def train_and_score(
     t1 = time.perf_counter()
     test_samples = samples if test_samples is None else test_samples
     scores = {w: evaluate_run(workdir, test_samples, "test", which=w) for w in ("best", "last")}
+    # The same best checkpoint scored at its mixture mean (``--point mean``), not the paper's
+    # most probable mode: what the choice of point prediction is worth.
+    scores["best_mean"] = evaluate_run(workdir, test_samples, "test", which="best", point="mean")
     record = {
         "name": name,
         **meta,
@@ -273,6 +279,14 @@ def render_dataset(name: str, res: dict) -> list[str]:
             "probable maneuver's mode), best checkpoint on validation.",
             "",
         ]
+    sets = next((r.get("sets") for n, r in sorted(res.items()) if r.get("sets")), None)
+    if sets:
+        lines += [
+            "Config overrides of every run here: "
+            + ", ".join(f"`{a}`" for a in sets)
+            + f" (against `{DATASETS[name][0]}`).",
+            "",
+        ]
     lines += [
         "| model | 1 s | 2 s | 3 s | 4 s | 5 s | NLL (nats) | runs |",
         "|---|---|---|---|---|---|---|---|",
@@ -282,8 +296,13 @@ def render_dataset(name: str, res: dict) -> list[str]:
             lines.append(f"| {label} | {cells(rmse(res[b]))} | – | – |")
     for label, v in REPORTED.items():
         lines.append(f"| *{label}* | {cells(np.array(v))} | – | – |")
-    if any(n.startswith("F-s") for n in res):
-        m, s, seeds = seed_stats(res, "F-s", rmse)
+    gains = []
+    fruns = {n: r for n, r in res.items() if n.startswith("F-s")}
+    points = [("best", "**CDSTraj (this code)**", "")]
+    if fruns and all("best_mean" in r["test"] for r in fruns.values()):
+        points.append(("best_mean", "CDSTraj (this code), mixture-mean point", ", mixture mean"))
+    for which, label, tag in points if fruns else ():
+        m, s, seeds = seed_stats(res, "F-s", lambda r, w=which: rmse(r, w))
         nll_m, nll_s, _ = seed_stats(res, "F-s", lambda r: r["test"]["best"]["nll"])
         if len(seeds) > 1:
             row = " | ".join(
@@ -293,20 +312,21 @@ def render_dataset(name: str, res: dict) -> list[str]:
         else:
             row, nll = cells(m), f"{nll_m:.2f}"
         lines.append(
-            f"| **CDSTraj (this code)** | {row} | {nll} | "
+            f"| {label} | {row} | {nll} | "
             f"{len(seeds)} (seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}) |"
         )
         if cv:
             gain = 100 * (1 - m / rmse(cv))
-            lines += [
-                "",
-                "Gain over constant velocity (mean over seeds): "
+            gains.append(
+                f"Gain over constant velocity (mean over seeds{tag}): "
                 + ", ".join(
                     f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
                     for h, g in zip(HORIZONS, gain, strict=True)
                 )
-                + ".",
-            ]
+                + "."
+            )
+    for g in gains:
+        lines += ["", g]
     lines.append("")
     ab = [n for n in sorted(res) if n[:1] in "ABCDE" and n[1:3] == "-s"]
     if ab or any(n.startswith("F-s") for n in res):
@@ -369,9 +389,19 @@ def render_dataset(name: str, res: dict) -> list[str]:
     return lines
 
 
-def render(out: Path, argv: list[str]) -> str:
+def markers(block: str | None) -> tuple[str, str]:
+    """The begin/end markers of the generated block (``--block NAME`` gets its own)."""
+    if not block:
+        return BEGIN, END
+    if not block.replace("_", "").replace("-", "").isalnum():
+        raise SystemExit(f"--block {block}: letters, digits, '-' and '_' only")
+    return f"<!-- reproduce_ngsim_{block}:begin -->", f"<!-- reproduce_ngsim_{block}:end -->"
+
+
+def render(out: Path, argv: list[str], block: str | None = None) -> str:
+    begin, end = markers(block)
     lines = [
-        BEGIN,
+        begin,
         "",
         "Generated by `python benchmarks/reproduce_ngsim.py` from the cached runs under "
         f"`{out}` (last invocation: `{' '.join(argv) or '(defaults)'}`); edit the script, not "
@@ -379,8 +409,10 @@ def render(out: Path, argv: list[str]) -> str:
         "",
     ]
     for name in DATASETS:
-        lines += render_dataset(name, load_results(out / name))
-    lines.append(END)
+        res = load_results(out / name)
+        if res or not block:
+            lines += render_dataset(name, res)
+    lines.append(end)
     return "\n".join(lines)
 
 
@@ -428,17 +460,24 @@ def main(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--render-only", action="store_true")
+    p.add_argument(
+        "--block",
+        help="write the tables to their own generated block of --write (e.g. a recipe study "
+        "with --set overrides in its own --out), leaving the main tables alone",
+    )
     args = p.parse_args(argv)
+    markers(args.block)  # a bad name fails before any training
     out = Path(args.out)
     if not args.render_only:
         meta = {
             "commit": commit(),
             "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
             "date": time.strftime("%Y-%m-%d"),
+            "sets": args.set,
         }
         for name in args.dataset:
             run_dataset(name, args, meta)
-    write_doc(Path(args.write), render(out, argv))
+    write_doc(Path(args.write), render(out, argv, args.block))
     print(f"wrote {args.write}")
 
 

@@ -79,6 +79,39 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
     assert "5 s +25.0 %" in text  # 1 − 6/8
     assert "| A (A-s0) | – | ✓ | ✓ | ✓ | ✓ | 0.90 |" in text
     assert "3 trainings" in text and "`abc1234`" in text
+    assert "mixture-mean" not in text  # old records have no best_mean score
+
+
+def test_render_adds_the_mixture_mean_row_and_the_overrides():
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
+        "F-s1": fake_record("F-s1", [0.7, 1.2, 2.2, 3.2, 7.0], seed=1),
+    }
+    for n, v in (("F-s0", 4.0), ("F-s1", 6.0)):
+        mean = dict(res[n]["test"]["best"], rmse_m=dict.fromkeys(reproduce_ngsim.HORIZONS, v))
+        res[n]["test"]["best_mean"] = mean
+        res[n]["sets"] = ["train.nll_epochs=12"]
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "| CDSTraj (this code), mixture-mean point | 5.00 ± 1.00 |" in text
+    assert "Gain over constant velocity (mean over seeds, mixture mean):" in text
+    assert "5 s +37.5 %" in text  # 1 − 5/8
+    assert "`train.nll_epochs=12` (against `configs/ngsim.py`)" in text
+
+
+def test_block_markers_keep_a_recipe_study_apart(tmp_path):
+    begin, end = reproduce_ngsim.markers("recipe")
+    assert begin == "<!-- reproduce_ngsim_recipe:begin -->"
+    doc = tmp_path / "r.md"
+    doc.write_text(f"# R\n\n{reproduce_ngsim.BEGIN}\nmain\n{reproduce_ngsim.END}\n")
+    text = reproduce_ngsim.render(tmp_path / "empty", [], "recipe")
+    assert text.startswith(begin) and text.endswith(end) and "not run yet" not in text
+    reproduce_ngsim.write_doc(doc, text)
+    reproduce_ngsim.write_doc(doc, text)
+    out = doc.read_text()
+    assert out.count(begin) == 1 and "\nmain\n" in out
+    with pytest.raises(SystemExit):
+        reproduce_ngsim.markers("no spaces")
 
 
 def test_write_doc_replaces_only_between_markers(tmp_path):
@@ -174,7 +207,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
         (tmp_path / "run" / "checkpoints").mkdir(parents=True)
         return {"status": "early_stopped", "step": 5}
 
-    def fake_eval(workdir, data, split, *, which):
+    def fake_eval(workdir, data, split, *, which, point="mode"):
         return {"rmse_m": dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0), "which": which}
 
     monkeypatch.setattr(loop, "train", fake_train)
