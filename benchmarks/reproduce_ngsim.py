@@ -3,7 +3,7 @@
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
-        [--studies mirror sumo] [--set KEY=VALUE ...] [--only MODEL ...]
+        [--studies mirror sumo] [--sumo-seeds 0] [--set KEY=VALUE ...] [--only MODEL ...]
         [--write docs/results.md] [--render-only] [--block NAME]
 
 For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban``:
@@ -14,10 +14,10 @@ config, then trains and evaluates, on the test split:
 * ``F-s<seed>``: the full model, once per ``--seeds`` (reported as mean ± std);
 * ``A-s0`` … ``E-s0``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`);
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
-* ``sumo-pretrain`` + ``sumo-s0`` (``--studies sumo``): the full model pre-trained on the
-  bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
+* ``sumo-pretrain`` + ``sumo-s<seed>`` (``--studies sumo``): the full model pre-trained once on
+  the bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
   ~17k training windows), then fine-tuned on the data set with the config's whole schedule
-  (``train.init_from``);
+  (``train.init_from``), once per ``--sumo-seeds`` (default 0);
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
@@ -62,6 +62,11 @@ COMPONENTS = (
     ("ST fusion", "use_st_fusion"),
     ("maneuver dec.", "use_maneuver_decoder"),
 )
+GROUPS = (
+    ("F-s", "**CDSTraj (this code)**"),
+    ("sumo-s", "CDSTraj, SUMO pre-trained then fine-tuned"),
+)
+"""Runs reported as mean ± std over their seeds: (name prefix, row label)."""
 BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
 
 
@@ -96,8 +101,10 @@ def experiments(args) -> list[tuple[str, dict]]:
     out += [(f"F-s{s}", {"train.seed": s}) for s in args.seeds[1:]]
     if "mirror" in args.studies:
         out.append(("nomirror-s0", {"train.mirror_prob": 0.0, "train.seed": 0}))
-    if "sumo" in args.studies:
-        out.append(("sumo-s0", {"train.seed": 0, "pretrain": "sumo-pretrain"}))
+    if "sumo" in args.studies:  # one pre-training, fine-tuned once per --sumo-seeds
+        out += [
+            (f"sumo-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain"}) for s in args.sumo_seeds
+        ]
     if args.only:
         out = [e for e in out if e[0] in args.only]
     return out
@@ -297,34 +304,39 @@ def render_dataset(name: str, res: dict) -> list[str]:
     for label, v in REPORTED.items():
         lines.append(f"| *{label}* | {cells(np.array(v))} | – | – |")
     gains = []
-    fruns = {n: r for n, r in res.items() if n.startswith("F-s")}
-    points = [("best", "**CDSTraj (this code)**", "")]
-    if fruns and all("best_mean" in r["test"] for r in fruns.values()):
-        points.append(("best_mean", "CDSTraj (this code), mixture-mean point", ", mixture mean"))
-    for which, label, tag in points if fruns else ():
-        m, s, seeds = seed_stats(res, "F-s", lambda r, w=which: rmse(r, w))
-        nll_m, nll_s, _ = seed_stats(res, "F-s", lambda r: r["test"]["best"]["nll"])
-        if len(seeds) > 1:
-            row = " | ".join(
-                "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True)
+    for prefix, label in GROUPS:
+        group = [r for n, r in res.items() if n.startswith(prefix) and n[len(prefix) :].isdigit()]
+        if not group:
+            continue
+        points = [("best", label, "")]
+        if all("best_mean" in r["test"] for r in group):
+            points.append(
+                ("best_mean", f"{label.strip('*')}, mixture-mean point", ", mixture mean")
             )
-            nll = f"{nll_m:.2f} ± {nll_s:.2f}"
-        else:
-            row, nll = cells(m), f"{nll_m:.2f}"
-        lines.append(
-            f"| {label} | {row} | {nll} | "
-            f"{len(seeds)} (seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}) |"
-        )
-        if cv:
-            gain = 100 * (1 - m / rmse(cv))
-            gains.append(
-                f"Gain over constant velocity (mean over seeds{tag}): "
-                + ", ".join(
-                    f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
-                    for h, g in zip(HORIZONS, gain, strict=True)
+        for which, row_label, tag in points:
+            m, s, seeds = seed_stats(res, prefix, lambda r, w=which: rmse(r, w))
+            nll_m, nll_s, _ = seed_stats(res, prefix, lambda r: r["test"]["best"]["nll"])
+            if len(seeds) > 1:
+                row = " | ".join(
+                    "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True)
                 )
-                + "."
+                nll = f"{nll_m:.2f} ± {nll_s:.2f}"
+            else:
+                row, nll = cells(m), f"{nll_m:.2f}"
+            lines.append(
+                f"| {row_label} | {row} | {nll} | "
+                f"{len(seeds)} (seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}) |"
             )
+            if cv:
+                gain = 100 * (1 - m / rmse(cv))
+                gains.append(
+                    f"Gain over constant velocity ({label.strip('*')}, mean over seeds{tag}): "
+                    + ", ".join(
+                        f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
+                        for h, g in zip(HORIZONS, gain, strict=True)
+                    )
+                    + "."
+                )
     for g in gains:
         lines += ["", g]
     lines.append("")
@@ -455,6 +467,13 @@ def main(argv=None):
         default=[1, 1],
         metavar=("MSE", "NLL"),
         help="epochs of the SUMO pre-training stages (the fine-tuning runs the config's)",
+    )
+    p.add_argument(
+        "--sumo-seeds",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="fine-tuning seeds after the (shared) SUMO pre-training",
     )
     p.add_argument("--only", nargs="*", help="run only these names (e.g. F-s0 A-s0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -77,6 +77,7 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
     assert "0.60 ± 0.10 | 1.10 ± 0.10 | 2.10 ± 0.10 | 3.10 ± 0.10 | 6.00 ± 1.00" in text
     assert "2 (seeds 0, 1)" in text
     assert "5 s +25.0 %" in text  # 1 − 6/8
+    assert "SUMO pre-trained" not in text
     assert "| A (A-s0) | – | ✓ | ✓ | ✓ | ✓ | 0.90 |" in text
     assert "3 trainings" in text and "`abc1234`" in text
     assert "mixture-mean" not in text  # old records have no best_mean score
@@ -94,7 +95,7 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
         res[n]["sets"] = ["train.nll_epochs=12"]
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
     assert "| CDSTraj (this code), mixture-mean point | 5.00 ± 1.00 |" in text
-    assert "Gain over constant velocity (mean over seeds, mixture mean):" in text
+    assert "(CDSTraj (this code), mean over seeds, mixture mean): 1 s" in text
     assert "5 s +37.5 %" in text  # 1 − 5/8
     assert "`train.nll_epochs=12` (against `configs/ngsim.py`)" in text
 
@@ -237,4 +238,22 @@ def test_write_doc_keeps_each_scripts_block_in_its_own_place(tmp_path):
     assert text == (
         f"# R\n\n## Real\n\n{reproduce_ngsim.BEGIN}\ntables 1\n{reproduce_ngsim.END}\n\n"
         f"## Schedules\n\n{schedules.BEGIN}\nstudy 1\n{schedules.END}\n"
+    )
+
+
+def test_render_reports_sumo_seeds_as_their_own_row():
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
+        "sumo-pretrain": fake_record("sumo-pretrain", [2.0] * 5),
+        "sumo-s0": fake_record("sumo-s0", [0.4, 0.8, 1.6, 2.4, 3.0], seed=0),
+        "sumo-s1": fake_record("sumo-s1", [0.6, 1.0, 1.8, 2.6, 5.0], seed=1),
+    }
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    row = "| CDSTraj, SUMO pre-trained then fine-tuned | 0.50 ± 0.10 |"
+    assert row in text and "2 (seeds 0, 1) |" in text
+    assert "(CDSTraj, SUMO pre-trained then fine-tuned, mean over seeds): 1 s +50.0 %" in text
+    # the pre-training run is not one of the fine-tuning seeds
+    assert (
+        "| **CDSTraj (this code)** | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 | 1 (seed 0) |" in text
     )
