@@ -269,15 +269,17 @@ def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, lis
     return vals.mean(0), vals.std(0), sorted(r["config"]["train"]["seed"] for r in recs)
 
 
-def render_dataset(name: str, res: dict) -> list[str]:
+def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
+    """The Markdown of one data set's tables; its heading at ``level`` (``###``)."""
+    hashes = "#" * level
     if not res:
-        return [f"### {name}: not run yet", ""]
+        return [f"{hashes} {name}: not run yet", ""]
     any_rec = next(iter(res.values()))
     cv = res.get("cv")
     lines = []
     sizes = cv["test"]["best"] if cv else None
     title = {"us101": "NGSIM US-101", "urban": "Urban NGSIM (Lankershim + Peachtree)"}[name]
-    lines += [f"### {title}", ""]
+    lines += [f"{hashes} {title}", ""]
     if sizes:
         counts = " / ".join(str(sizes["valid_points_by_horizon"][h]) for h in HORIZONS)
         lines += [
@@ -423,7 +425,8 @@ def render(out: Path, argv: list[str], block: str | None = None) -> str:
     for name in DATASETS:
         res = load_results(out / name)
         if res or not block:
-            lines += render_dataset(name, res)
+            # a named block sits under its own section heading in the document
+            lines += render_dataset(name, res, level=4 if block else 3)
     lines.append(end)
     return "\n".join(lines)
 

@@ -113,6 +113,12 @@ def test_block_markers_keep_a_recipe_study_apart(tmp_path):
     assert out.count(begin) == 1 and "\nmain\n" in out
     with pytest.raises(SystemExit):
         reproduce_ngsim.markers("no spaces")
+    (tmp_path / "out" / "us101").mkdir(parents=True)
+    rec = fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0])
+    (tmp_path / "out" / "us101" / "cv.json").write_text(json.dumps(rec))
+    text = reproduce_ngsim.render(tmp_path / "out", [], "recipe")
+    assert "\n#### NGSIM US-101\n" in text and "Urban" not in text  # under its own section
+    assert "\n### NGSIM US-101\n" in reproduce_ngsim.render(tmp_path / "out", [])
 
 
 def test_write_doc_replaces_only_between_markers(tmp_path):
