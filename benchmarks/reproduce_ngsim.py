@@ -408,7 +408,7 @@ def markers(block: str | None) -> tuple[str, str]:
     if not block:
         return BEGIN, END
     if not block.replace("_", "").replace("-", "").isalnum():
-        raise SystemExit(f"--block {block}: letters, digits, '-' and '_' only")
+        raise ValueError(f"--block {block}: letters, digits, '-' and '_' only")
     return f"<!-- reproduce_ngsim_{block}:begin -->", f"<!-- reproduce_ngsim_{block}:end -->"
 
 
@@ -488,7 +488,10 @@ def main(argv=None):
         "with --set overrides in its own --out), leaving the main tables alone",
     )
     args = p.parse_args(argv)
-    markers(args.block)  # a bad name fails before any training
+    try:
+        markers(args.block)  # a bad name fails (exit status 2) before any training
+    except ValueError as e:
+        p.error(str(e))
     out = Path(args.out)
     if not args.render_only:
         meta = {

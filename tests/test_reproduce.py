@@ -111,8 +111,11 @@ def test_block_markers_keep_a_recipe_study_apart(tmp_path):
     reproduce_ngsim.write_doc(doc, text)
     out = doc.read_text()
     assert out.count(begin) == 1 and "\nmain\n" in out
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match="--block no spaces"):
         reproduce_ngsim.markers("no spaces")
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.main(["--render-only", "--block", "a b", "--write", str(doc)])
+    assert e.value.code == 2 and doc.read_text() == out  # nothing written
     (tmp_path / "out" / "us101").mkdir(parents=True)
     rec = fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0])
     (tmp_path / "out" / "us101" / "cv.json").write_text(json.dumps(rec))
