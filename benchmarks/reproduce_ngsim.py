@@ -157,7 +157,7 @@ def train_and_score(
     Args:
         test_samples: the sample directory whose test split is scored (default ``samples``).
     """
-    from cdstraj_jax.evaluation.evaluate import evaluate_run
+    from cdstraj_jax.evaluation.evaluate import evaluate_run, load_run
     from cdstraj_jax.training.loop import train
 
     finished = workdir / "trained.json"
@@ -176,10 +176,17 @@ def train_and_score(
         )
     t1 = time.perf_counter()
     test_samples = samples if test_samples is None else test_samples
-    scores = {w: evaluate_run(workdir, test_samples, "test", which=w) for w in ("best", "last")}
-    # The same best checkpoint scored at its mixture mean (``--point mean``), not the paper's
-    # most probable mode: what the choice of point prediction is worth.
-    scores["best_mean"] = evaluate_run(workdir, test_samples, "test", which="best", point="mean")
+    # The best checkpoint is also scored at its mixture mean (``--point mean``), not the
+    # paper's most probable mode: what the choice of point prediction is worth. Both points
+    # come from one prediction pass, and the last checkpoint is only rescored when it is not
+    # the best one, because the diffusion sampling dominates an evaluation's cost.
+    best = evaluate_run(workdir, test_samples, "test", which="best", points=("mode", "mean"))
+    scores = {"best": best["mode"], "best_mean": best["mean"]}
+    last_step = load_run(workdir, which="last")[2]
+    if last_step == best["mode"]["checkpoint"]["step"]:
+        scores["last"] = {**best["mode"], "checkpoint": {"which": "last", "step": last_step}}
+    else:
+        scores["last"] = evaluate_run(workdir, test_samples, "test", which="last")
     record = {
         "name": name,
         **meta,

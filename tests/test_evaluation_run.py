@@ -152,3 +152,18 @@ def test_evaluate_point_mean_differs_from_mode(run, capsys):
     with pytest.raises(SystemExit) as e:
         main([*args, "--point", "median"])
     assert e.value.code == 2
+
+
+def test_one_pass_at_several_points_equals_one_pass_per_point(run):
+    from cdstraj_jax.errors import InputError
+    from cdstraj_jax.evaluation.evaluate import evaluate_run
+
+    both = evaluate_run(run / "run", run / "samples", "test", points=("mode", "mean"))
+    for p in ("mode", "mean"):
+        one = evaluate_run(run / "run", run / "samples", "test", point=p)
+        assert both[p]["point"] == p
+        for k in ("rmse_m", "ade_m", "fde_m", "nll", "nbr_min_ade_m"):
+            assert both[p][k] == pytest.approx(one[k], rel=1e-6), (p, k)
+    assert both["mode"]["rmse_m"] != both["mean"]["rmse_m"]
+    with pytest.raises(InputError, match="median"):
+        evaluate_run(run / "run", run / "samples", "test", points=("mode", "median"))

@@ -217,11 +217,24 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
         (tmp_path / "run" / "checkpoints").mkdir(parents=True)
         return {"status": "early_stopped", "step": 5}
 
-    def fake_eval(workdir, data, split, *, which, point="mode"):
-        return {"rmse_m": dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0), "which": which}
+    evals = []
+
+    def fake_eval(workdir, data, split, *, which, points=None):
+        evals.append((which, points))
+        step = {"best": 4, "last": 5}[which]
+        res = {
+            p: {
+                "rmse_m": dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0),
+                "checkpoint": {"which": which, "step": step},
+                "point": p,
+            }
+            for p in points or ("mode",)
+        }
+        return res if points else res["mode"]
 
     monkeypatch.setattr(loop, "train", fake_train)
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
+    monkeypatch.setattr(evaluate, "load_run", lambda workdir, which: (None, None, 5))
     result = tmp_path / "F-s0.json"
     args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
     reproduce_ngsim.train_and_score(*args)
@@ -229,7 +242,34 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     result.unlink()  # as if the session ended between training and scoring
     reproduce_ngsim.train_and_score(*args)
     assert calls == [False]  # not resumed past its early stop
-    assert json.loads(result.read_text())["test"]["last"]["which"] == "last"
+    test = json.loads(result.read_text())["test"]
+    assert test["last"]["checkpoint"] == {"which": "last", "step": 5}
+    assert test["best_mean"]["point"] == "mean" and test["best"]["point"] == "mode"
+    # both points of the best checkpoint come from one pass; the last one is scored apart
+    assert evals[-2:] == [("best", ("mode", "mean")), ("last", None)]
+
+
+def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monkeypatch):
+    from cdstraj_jax.evaluation import evaluate
+
+    (tmp_path / "run").mkdir()
+    summary = {"summary": {"status": "done", "step": 5}, "train_s": 1.0, "resumed": False}
+    (tmp_path / "run" / "trained.json").write_text(json.dumps(summary))
+    evals = []
+
+    def fake_eval(workdir, data, split, *, which, points=None):
+        evals.append(which)
+        rmse = dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0)
+        return {p: {"rmse_m": rmse, "checkpoint": {"which": which, "step": 5}} for p in points}
+
+    monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
+    monkeypatch.setattr(evaluate, "load_run", lambda workdir, which: (None, None, 5))
+    result = tmp_path / "F-s0.json"
+    reproduce_ngsim.train_and_score("F-s0", None, tmp_path / "run", tmp_path, result, {})
+    test = json.loads(result.read_text())["test"]
+    assert evals == ["best"]
+    assert test["last"]["checkpoint"] == {"which": "last", "step": 5}
+    assert test["best"]["checkpoint"] == {"which": "best", "step": 5}
 
 
 def test_write_doc_keeps_each_scripts_block_in_its_own_place(tmp_path):

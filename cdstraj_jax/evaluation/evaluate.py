@@ -51,12 +51,13 @@ POINTS = {"mode": best_mode, "mean": mixture_mean}
 """The point predictions RMSE/ADE/FDE can score (``point=``)."""
 
 
-def evaluate_params(
+def evaluate_points(
     params,
     ds: SampleDataset,
     cfg: Config,
     split: str,
     key: jax.Array,
+    points: tuple[str, ...] = ("mode",),
     *,
     num_samples: int | None = None,
     method: str | None = None,
@@ -64,24 +65,34 @@ def evaluate_params(
     batch_size: int | None = None,
     max_batches: int | None = None,
     nested: bool = False,
-    point: str = "mode",
-) -> dict:
-    """Metrics of the model on ``split``.
+) -> dict[str, dict]:
+    """Metrics of the model on ``split``, once per point prediction, from one prediction pass.
+
+    The diffusion sampling and the decoder run once per batch; only the point that RMSE, ADE
+    and FDE score differs between the results, so NLL, maneuver accuracies and the neighbour
+    minADE/minFDE are the same in each.
 
     Args:
         key: split per batch by ``fold_in``; the same key gives the same metrics.
+        points: the point predictions to score, keys of :data:`POINTS`.
         num_samples, method, num_inference_steps: the diffusion's K, sampler and steps.
-        nested: the full nested result (:meth:`MetricAccumulator.result`); otherwise a flat
-            dict for logging (``rmse_1s_m`` … ``rmse_5s_m``, ``rmse_mean_m``, ``nll``, ...).
-        point: the point prediction scored by RMSE/ADE/FDE, a key of :data:`POINTS`.
+        nested: the full nested results (:meth:`MetricAccumulator.result`); otherwise flat
+            dicts for logging (``rmse_1s_m`` … ``rmse_5s_m``, ``rmse_mean_m``, ``nll``, ...).
+
+    Returns:
+        ``{point: result}`` for each of ``points``.
 
     Raises:
-        InputError: an unknown ``point``.
+        InputError: an unknown point, or none.
     """
-    if point not in POINTS:
-        raise InputError(None, f"--point {point}: unknown (known: {', '.join(POINTS)})")
+    unknown = [p for p in points if p not in POINTS]
+    if unknown or not points:
+        raise InputError(
+            None,
+            f"--point {unknown[0] if unknown else '(none)'}: unknown (known: {', '.join(POINTS)})",
+        )
     bs = batch_size or cfg.train.eval_batch_size
-    acc = MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz)
+    accs = {p: MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz) for p in points}
     for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
         if max_batches is not None and i >= max_batches:
             break
@@ -99,28 +110,54 @@ def evaluate_params(
         if out.lat_log_probs is not None:
             lat_pred = np.asarray(jnp.argmax(out.lat_log_probs, -1))
             lon_pred = np.asarray(jnp.argmax(out.lon_log_probs, -1))
-        acc.add(
-            pred=POINTS[point](out),
-            fut=batch["fut"],
-            fut_mask=batch["fut_mask"],
-            sample_mask=batch["sample_mask"],
-            lat=batch["lat_maneuver"],
-            lon=batch["lon_maneuver"],
-            nll=nll,
-            lat_pred=lat_pred,
-            lon_pred=lon_pred,
-        )
+        units = mask = None
         if out.nbr_units is not None:
             units = np.asarray(out.nbr_units)
             mask = np.asarray(batch["nbr_fut_mask"]) & np.asarray(out.nbr_pred_mask)[..., None]
-            acc.add_neighbours(
-                samples=units,
-                nbr_fut=batch["nbr_fut"],
-                nbr_fut_mask=mask,
+        for p, acc in accs.items():
+            acc.add(
+                pred=POINTS[p](out),
+                fut=batch["fut"],
+                fut_mask=batch["fut_mask"],
                 sample_mask=batch["sample_mask"],
+                lat=batch["lat_maneuver"],
+                lon=batch["lon_maneuver"],
+                nll=nll,
+                lat_pred=lat_pred,
+                lon_pred=lon_pred,
             )
-    result = acc.result()
-    return result if nested else flatten(result)
+            if units is not None:
+                acc.add_neighbours(
+                    samples=units,
+                    nbr_fut=batch["nbr_fut"],
+                    nbr_fut_mask=mask,
+                    sample_mask=batch["sample_mask"],
+                )
+    results = {p: acc.result() for p, acc in accs.items()}
+    return results if nested else {p: flatten(r) for p, r in results.items()}
+
+
+def evaluate_params(
+    params,
+    ds: SampleDataset,
+    cfg: Config,
+    split: str,
+    key: jax.Array,
+    *,
+    point: str = "mode",
+    **kwargs,
+) -> dict:
+    """Metrics of the model on ``split`` at one point prediction (:func:`evaluate_points`).
+
+    Args:
+        point: the point prediction scored by RMSE/ADE/FDE, a key of :data:`POINTS`.
+        **kwargs: ``num_samples``, ``method``, ``num_inference_steps``, ``batch_size``,
+            ``max_batches`` and ``nested``, as :func:`evaluate_points` takes them.
+
+    Raises:
+        InputError: an unknown ``point``.
+    """
+    return evaluate_points(params, ds, cfg, split, key, (point,), **kwargs)[point]
 
 
 def evaluate_baseline(
@@ -197,10 +234,13 @@ def evaluate_run(
     num_inference_steps: int | None = None,
     seed: int = 0,
     point: str = "mode",
+    points: tuple[str, ...] | None = None,
 ) -> dict:
     """What ``cdstraj evaluate`` prints: metrics of a run (or a baseline) on ``split``.
 
-    ``point`` picks the model's point prediction (:data:`POINTS`); baselines have one.
+    ``point`` picks the model's point prediction (:data:`POINTS`); baselines have one. With
+    ``points``, the run is scored at each of them from one prediction pass
+    (:func:`evaluate_points`) and the result is ``{point: metrics}``.
     """
     ds = SampleDataset(data_dir)
     if baseline is not None:
@@ -212,22 +252,26 @@ def evaluate_run(
         return {**result, "model": baseline, "split": split}
     cfg, params, step = load_run(workdir, which=which)
     ds.check_compatible(cfg.data)
-    result = evaluate_params(
+    results = evaluate_points(
         params,
         ds,
         cfg,
         split,
         jax.random.key(seed),
+        (point,) if points is None else tuple(points),
         nested=True,
         num_samples=num_samples,
         method=method,
         num_inference_steps=num_inference_steps,
-        point=point,
     )
-    return {
-        **result,
-        "model": cfg.name,
-        "point": point,
-        "checkpoint": {"which": which, "step": step},
-        "split": split,
+    results = {
+        p: {
+            **r,
+            "model": cfg.name,
+            "point": p,
+            "checkpoint": {"which": which, "step": step},
+            "split": split,
+        }
+        for p, r in results.items()
     }
+    return results[point] if points is None else results
