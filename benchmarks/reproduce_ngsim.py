@@ -137,15 +137,24 @@ def prepare_data(name: str, out: Path, cfg) -> Path:
     return samples
 
 
-def prepare_sumo(out: Path, cfg) -> Path:
-    """Windows the bundled SUMO highway tracks with ``cfg``'s windowing (hashed split)."""
+def prepare_sumo(out: Path, cfg, tracks: str | None = None, t0_stride: int | None = None) -> Path:
+    """Windows the pre-training tracks with ``cfg``'s windowing (hashed scene split).
+
+    Args:
+        tracks: a SUMO track table (``cdstraj simulate``); ``None``: the bundled one.
+        t0_stride: the windows' ``t0`` stride (``None``: the config's). Simulated scenes
+            give far more windows than a CommonRoad scene, so a coarser stride keeps the
+            pre-training to a few hundred steps without dropping scenes.
+    """
     from cdstraj_jax.data.bundled import bundled_tracks_path
     from cdstraj_jax.data.pipeline import make_windows
 
     samples = out / "sumo-samples"
     if not samples.exists():
         data = dataclasses.replace(cfg.data, split_scenes=None)
-        make_windows(bundled_tracks_path(), samples, data)
+        if t0_stride is not None:
+            data = dataclasses.replace(data, t0_stride=t0_stride, eval_t0_stride=t0_stride)
+        make_windows(bundled_tracks_path() if tracks is None else tracks, samples, data)
     return samples
 
 
@@ -226,7 +235,7 @@ def run_dataset(name: str, args, meta) -> None:
         cfg = run_config(base, overrides)
         if "pretrain" in overrides:
             pre_dir = out / "runs" / overrides["pretrain"]
-            pre_samples = prepare_sumo(out, base)
+            pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
             if not (out / f"{overrides['pretrain']}.json").exists():
                 mse_e, nll_e = args.pretrain_epochs
                 pre_cfg = override(
@@ -244,7 +253,13 @@ def run_dataset(name: str, args, meta) -> None:
                     pre_dir,
                     pre_samples,
                     out / f"{overrides['pretrain']}.json",
-                    {**meta, "config": to_dict(pre_cfg), "data": "bundled SUMO"},
+                    {
+                        **meta,
+                        "config": to_dict(pre_cfg),
+                        "data": args.pretrain_data or "bundled SUMO",
+                        "data_t0_stride": args.pretrain_t0_stride or pre_cfg.data.t0_stride,
+                        "data_train_windows": SampleDataset(pre_samples).num_samples("train"),
+                    },
                     test_samples=samples,
                 )
             cfg = override(cfg, [f"train.init_from={pre_dir}"])
@@ -301,6 +316,13 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
             "Config overrides of every run here: "
             + ", ".join(f"`{a}`" for a in sets)
             + f" (against `{DATASETS[name][0]}`).",
+            "",
+        ]
+    pre = res.get("sumo-pretrain")
+    if pre and pre.get("data", "bundled SUMO") != "bundled SUMO":
+        lines += [
+            f"SUMO pre-training data: `{pre['data']}`, windows with a `t0` every "
+            f"{pre['data_t0_stride']} frames, {pre['data_train_windows']} training windows.",
             "",
         ]
     lines += [
@@ -477,6 +499,15 @@ def main(argv=None):
         default=[1, 1],
         metavar=("MSE", "NLL"),
         help="epochs of the SUMO pre-training stages (the fine-tuning runs the config's)",
+    )
+    p.add_argument(
+        "--pretrain-data",
+        help="SUMO track table to pre-train on (cdstraj simulate; default: the bundled one)",
+    )
+    p.add_argument(
+        "--pretrain-t0-stride",
+        type=int,
+        help="t0 stride of the pre-training windows (default: the config's data.t0_stride)",
     )
     p.add_argument(
         "--sumo-seeds",

@@ -48,10 +48,11 @@ def cmd_inspect(args):
 
 
 def cmd_simulate(args):
-    from cdstraj_jax.data.simulate import SimConfig, simulate_tracks
+    from cdstraj_jax.data.simulate import load_sim_config, simulate_tracks
 
-    sim = SimConfig(seed=args.seed, duration_s=args.duration)
-    summary = simulate_tracks(args.out, sim, overwrite=args.overwrite)
+    sim = load_sim_config(args.config, args.set or [], seed=args.seed, duration_s=args.duration)
+    seeds = tuple(args.seeds) if args.seeds else None
+    summary = simulate_tracks(args.out, sim, overwrite=args.overwrite, seeds=seeds)
     from cdstraj_jax.data.pipeline import format_summary
 
     print(format_summary(summary))
@@ -182,12 +183,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="SUMO highway simulation -> track table (extra 'sim')")
     s.add_argument("--out", required=True, help="track table to write (.parquet)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--config",
+        help="file whose get_config() returns a SimConfig (e.g. configs/sumo_us101.py)",
+    )
+    s.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="SimConfig override, e.g. lanes=4"
+    )
+    seed = s.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=int, default=None, help="SUMO seed (default: the config's)")
+    seed.add_argument(
+        "--seeds", type=int, nargs="+", help="one simulation (one scene) per seed, one table"
+    )
     s.add_argument(
         "--duration",
         type=float,
-        default=600.0,
-        help="recorded seconds per scene (after the warm-up)",
+        default=None,
+        help="recorded seconds per scene after the warm-up (default: the config's, else 600)",
     )
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_simulate)

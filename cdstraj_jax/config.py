@@ -386,7 +386,12 @@ def _set(obj, parts, value, key):
 
 
 def load_config(path: str | os.PathLike, overrides=()) -> Config:
-    """Loads ``get_config()`` from a config file in ``configs/`` and applies overrides."""
+    """Loads ``get_config()`` from a config file in ``configs/`` and applies overrides.
+
+    Most config files return a :class:`Config`; ``configs/sumo_*.py`` return the
+    :class:`~cdstraj_jax.data.simulate.SimConfig` of a simulated scenario, and the overrides
+    then name its fields.
+    """
     if not os.path.exists(path):
         raise InputError(path, "config file does not exist")
     spec = importlib.util.spec_from_file_location("cdstraj_config", path)

@@ -222,6 +222,40 @@ class SimConfig:
             raise InputError(None, "sim.car_types / sim.truck_types must not be empty")
 
 
+def load_sim_config(
+    path: str | os.PathLike | None,
+    overrides=(),
+    *,
+    seed: int | None = None,
+    duration_s: float | None = None,
+) -> SimConfig:
+    """The scenario of ``cdstraj simulate``: a config file's ``get_config()`` or the defaults.
+
+    Args:
+        path: a file in ``configs/`` whose ``get_config()`` returns a :class:`SimConfig`
+            (``configs/sumo_us101.py``); ``None``: :class:`SimConfig` with a 600 s recording.
+        overrides: ``"key=value"`` field overrides (``"main_flow_veh_h=4000"``).
+        seed, duration_s: ``--seed`` / ``--duration``; ``None`` keeps the config's.
+
+    Raises:
+        InputError: a missing file, one whose ``get_config()`` is not a :class:`SimConfig`,
+            an unknown field or a value that does not parse.
+    """
+    from cdstraj_jax.config import load_config, override
+
+    if path is None:
+        cfg = override(SimConfig(duration_s=600.0), list(overrides))
+    else:
+        cfg = load_config(path, list(overrides))
+        if not isinstance(cfg, SimConfig):
+            raise InputError(path, f"get_config() returns a {type(cfg).__name__}, not a SimConfig")
+    if seed is not None:
+        cfg = dataclasses.replace(cfg, seed=seed)
+    if duration_s is not None:
+        cfg = dataclasses.replace(cfg, duration_s=duration_s)
+    return cfg
+
+
 # --------------------------------------------------------------------------------------------
 # Finding SUMO
 
@@ -514,6 +548,7 @@ def simulate_tracks(
     *,
     overwrite: bool = False,
     fcd_dir: str | os.PathLike | None = None,
+    seeds: tuple[int, ...] | None = None,
 ) -> dict:
     """Simulates, converts and writes the track table: ``cdstraj simulate``.
 
@@ -524,6 +559,9 @@ def simulate_tracks(
         overwrite: replace an existing ``out`` (and ``fcd_dir``).
         fcd_dir: keep the simulation directory (network, demand, FCD) there; by default it
             is built in a temporary directory and deleted.
+        seeds: simulate the scenario once per seed (``config.seed`` is ignored) into
+            ``<fcd_dir>/seed<N>`` and write one table with a scene per seed
+            (``<name>_seed<N>``), so a scene-wise train/val/test split has scenes to split.
 
     Returns:
         ``{"out": ..., "fcd": ... or None, "sumo_version": ..., **summarize_tracks(table)}``.
@@ -532,18 +570,32 @@ def simulate_tracks(
         FileExistsError: ``out`` exists and not ``overwrite``.
         SumoNotFoundError, InputError, RuntimeError: as :func:`simulate`.
     """
-    from cdstraj_jax.data.schema import summarize_tracks, write_tracks
+    from cdstraj_jax.data.schema import concat_tracks, summarize_tracks, write_tracks
 
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: exists; refusing to overwrite (pass --overwrite)")
     cfg = config or SimConfig()
+    if seeds is not None and len(set(seeds)) != len(seeds):
+        raise InputError(None, f"--seeds {list(seeds)}: a seed is repeated")
     with tempfile.TemporaryDirectory(prefix="cdstraj-sim-") as tmp:
         sim_dir = Path(fcd_dir) if fcd_dir is not None else Path(tmp) / "sim"
-        fcd = simulate(sim_dir, config=cfg, overwrite=overwrite)
-        table = read_simulation(fcd)
+        if seeds is None:
+            fcd = simulate(sim_dir, config=cfg, overwrite=overwrite)
+            table = read_simulation(fcd)
+            version_dir = sim_dir
+        else:
+            # Everything is simulated before anything is written, so a failing seed leaves
+            # no partial table behind.
+            tables = []
+            for seed in seeds:
+                run_cfg = dataclasses.replace(cfg, seed=seed)
+                fcd = simulate(sim_dir / f"seed{seed}", config=run_cfg, overwrite=overwrite)
+                tables.append(read_simulation(fcd))
+            table = concat_tracks(tables)
+            fcd, version_dir = sim_dir, fcd.parent
         write_tracks(table, out)
-        version = json.loads((sim_dir / "simulation.json").read_text())["sumo_version"]
+        version = json.loads((version_dir / "simulation.json").read_text())["sumo_version"]
     return {
         "out": str(out),
         "fcd": str(fcd) if fcd_dir is not None else None,
