@@ -306,3 +306,23 @@ def test_render_reports_sumo_seeds_as_their_own_row():
     assert (
         "| **CDSTraj (this code)** | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 | 1 (seed 0) |" in text
     )
+
+
+def test_render_names_a_simulated_pretraining_table():
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "sumo-pretrain": {
+            **fake_record("sumo-pretrain", [2.0] * 5),
+            "data": "runs/sumo_us101.parquet",
+            "data_t0_stride": 10,
+            "data_train_windows": 1234,
+        },
+        "sumo-s1": fake_record("sumo-s1", [0.6, 1.0, 1.8, 2.6, 5.0], seed=1),
+    }
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert (
+        "SUMO pre-training data: `runs/sumo_us101.parquet`, windows with a `t0` every 10 "
+        "frames, 1234 training windows." in text
+    )
+    res["sumo-pretrain"]["data"] = "bundled SUMO"
+    assert "pre-training data" not in "\n".join(reproduce_ngsim.render_dataset("us101", res))

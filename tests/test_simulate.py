@@ -212,3 +212,60 @@ def test_bundled_tracks_read_and_match_readme():
     # 10 Hz, with enough track length for 3 s history + 5 s future windows.
     assert np.allclose(np.diff(np.unique(table.column("t").to_numpy()))[:5], 0.1)
     assert summary["duration_s"]["max_per_agent_s"] >= 8.0
+
+
+@needs_sumo
+def test_simulate_tracks_with_seeds_writes_one_scene_per_seed(tmp_path):
+    out = tmp_path / "tracks.parquet"
+    tiny = dataclasses.replace(SHORT, duration_s=10.0, warmup_s=30.0, seed=7)
+    summary = sim.simulate_tracks(out, tiny, seeds=(1, 2), fcd_dir=tmp_path / "s")
+    both = read_tracks(out)
+    scenes = both.column("scene").to_pylist()
+    assert set(scenes) == {"sumo_highway_seed1", "sumo_highway_seed2"}  # config.seed ignored
+    assert summary["scenes"] == 2 and summary["rows"] == both.num_rows
+    assert (tmp_path / "s" / "seed1" / "sumo_highway_seed1.xml").is_file()
+    # each scene is the simulation of its seed on its own
+    first = both.filter(np.asarray(scenes) == "sumo_highway_seed1")
+    alone = sim.read_simulation(
+        sim.simulate(tmp_path / "one", config=dataclasses.replace(tiny, seed=1))
+    )
+    assert first.num_rows == alone.num_rows > 0
+    np.testing.assert_array_equal(first.column("x").to_numpy(), alone.column("x").to_numpy())
+    second = both.filter(np.asarray(scenes) == "sumo_highway_seed2")
+    assert second.num_rows > 0
+    t = both.column("t").to_numpy()
+    assert t.min() >= tiny.warmup_s - 1e-9 and t.max() <= tiny.warmup_s + tiny.duration_s + 1e-9
+    with pytest.raises(InputError, match="repeated"):
+        sim.simulate_tracks(tmp_path / "again.parquet", tiny, seeds=(1, 1))
+    assert not (tmp_path / "again.parquet").exists()
+
+
+def test_load_sim_config_reads_a_config_file_and_overrides(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    cfg = sim.load_sim_config(repo / "configs" / "sumo_us101.py", ["lanes=4"], seed=3)
+    assert isinstance(cfg, sim.SimConfig) and cfg.name == "sumo_us101"
+    assert cfg.speed_limit_m_s == 20.0 and cfg.lanes == 4 and cfg.seed == 3
+    cfg.validate()
+    assert cfg.duration_s == 120.0
+    assert sim.load_sim_config(None, duration_s=30.0) == sim.SimConfig(duration_s=30.0)
+    assert sim.load_sim_config(None).duration_s == 600.0  # the CLI's long default recording
+    with pytest.raises(InputError, match="main_flow"):
+        sim.load_sim_config(None, ["main_flow=1"])
+    with pytest.raises(InputError, match="not a SimConfig") as e:
+        sim.load_sim_config(repo / "configs" / "ngsim.py")
+    assert "ngsim.py" in str(e.value)
+
+
+def test_cli_simulate_refuses_a_model_config_and_both_seed_flags(tmp_path, capsys):
+    from cdstraj_jax.cli import main
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "t.parquet"
+    args = ["simulate", "--out", str(out), "--config", str(repo / "configs" / "ngsim.py")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "ngsim.py" in err and "SimConfig" in err and "\n" not in err
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--out", str(out), "--seed", "1", "--seeds", "1", "2"])
+    assert e.value.code == 2
+    assert not out.exists()
