@@ -3,8 +3,9 @@
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
-        [--studies mirror sumo] [--sumo-seeds 0] [--set KEY=VALUE ...] [--only MODEL ...]
-        [--write docs/results.md] [--render-only] [--block NAME]
+        [--studies mirror sumo] [--sumo-seeds 0] [--pretrain-epochs MSE NLL]
+        [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
+        [--only MODEL ...] [--write docs/results.md] [--render-only] [--block NAME]
 
 For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban``:
 ``configs/mocad.py`` on Lankershim + Peachtree) it converts the CommonRoad scenes of
@@ -16,7 +17,9 @@ config, then trains and evaluates, on the test split:
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
 * ``sumo-pretrain`` + ``sumo-s<seed>`` (``--studies sumo``): the full model pre-trained once on
   the bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
-  ~17k training windows), then fine-tuned on the data set with the config's whole schedule
+  ~17k training windows), or on a table of ``cdstraj simulate`` (``--pretrain-data``, e.g. the
+  congested ``configs/sumo_us101.py``, windowed with a ``t0`` every ``--pretrain-t0-stride``
+  frames), then fine-tuned on the data set with the config's whole schedule
   (``train.init_from``), once per ``--sumo-seeds`` (default 0);
 * the constant-velocity and constant-acceleration baselines.
 
