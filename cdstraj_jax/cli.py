@@ -229,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--point",
         default="mode",
+        # evaluate.POINTS' keys; spelled out so that parsing imports no jax (a test checks it)
         choices=("mode", "mean"),
         help="RMSE of the most probable mode (the paper's protocol) or of the mixture mean",
     )
