@@ -170,12 +170,12 @@ def test_one_pass_at_several_points_equals_one_pass_per_point(run):
 
 
 def test_cli_point_choices_are_the_evaluators_points():
+    import argparse
+
     from cdstraj_jax.cli import build_parser
     from cdstraj_jax.evaluation.evaluate import POINTS
 
     parser = build_parser()
-    sub = next(
-        a for a in parser._actions if a.dest == "command" or a.choices and "evaluate" in a.choices
-    )
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     point = next(a for a in sub.choices["evaluate"]._actions if a.dest == "point")
     assert tuple(point.choices) == tuple(POINTS)
