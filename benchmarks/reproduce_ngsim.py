@@ -313,14 +313,21 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
             "probable maneuver's mode), best checkpoint on validation.",
             "",
         ]
-    sets = next((r.get("sets") for n, r in sorted(res.items()) if r.get("sets")), None)
-    if sets:
+    runs = {n: tuple(r.get("sets") or ()) for n, r in sorted(res.items()) if n not in ("cv", "ca")}
+    distinct = set(runs.values())
+    if len(distinct) == 1 and distinct != {()}:
         lines += [
             "Config overrides of every run here: "
-            + ", ".join(f"`{a}`" for a in sets)
+            + ", ".join(f"`{a}`" for a in distinct.pop())
             + f" (against `{DATASETS[name][0]}`).",
             "",
         ]
+    elif len(distinct) > 1:  # runs made by invocations with different --set share this --out
+        per_run = "; ".join(
+            f"{n}: " + (", ".join(f"`{a}`" for a in sets) if sets else "none")
+            for n, sets in runs.items()
+        )
+        lines += [f"Config overrides (against `{DATASETS[name][0]}`) by run: {per_run}.", ""]
     pre = res.get("sumo-pretrain")
     if pre and pre.get("data", "bundled SUMO") != "bundled SUMO":
         lines += [

@@ -97,7 +97,12 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
     assert "| CDSTraj (this code), mixture-mean point | 5.00 ± 1.00 |" in text
     assert "(CDSTraj (this code), mean over seeds, mixture mean): 1 s" in text
     assert "5 s +37.5 %" in text  # 1 − 5/8
-    assert "`train.nll_epochs=12` (against `configs/ngsim.py`)" in text
+    assert "every run here: `train.nll_epochs=12` (against `configs/ngsim.py`)" in text
+    # runs of different invocations in one --out are listed one by one, not as the first one's
+    res["F-s1"]["sets"] = []
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "every run here" not in text
+    assert "by run: F-s0: `train.nll_epochs=12`; F-s1: none." in text
 
 
 def test_block_markers_keep_a_recipe_study_apart(tmp_path):
