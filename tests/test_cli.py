@@ -74,6 +74,17 @@ def test_unknown_config_key_exits_2(tmp_path, tracks_file, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_simulation_config_is_not_a_model_config(tmp_path, tracks_file, capsys):
+    from pathlib import Path
+
+    sim_cfg = Path(__file__).resolve().parents[1] / "configs" / "sumo_us101.py"
+    out = tmp_path / "o"
+    assert main(["windows", str(tracks_file), "--out", str(out), "--config", str(sim_cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "sumo_us101.py" in err and "SimConfig, not a model Config" in err and "\n" not in err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("fmt", ["commonroad", "ngsim"])
 def test_bad_input_file_exits_2_and_writes_nothing(tmp_path, capsys, fmt):
     if fmt == "commonroad":
