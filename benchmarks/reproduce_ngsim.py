@@ -169,7 +169,8 @@ def train_and_score(
     Args:
         test_samples: the sample directory whose test split is scored (default ``samples``).
     """
-    from cdstraj_jax.evaluation.evaluate import evaluate_run, load_run
+    from cdstraj_jax.evaluation.evaluate import evaluate_run
+    from cdstraj_jax.training.checkpoint import Checkpointer
     from cdstraj_jax.training.loop import train
 
     finished = workdir / "trained.json"
@@ -194,7 +195,11 @@ def train_and_score(
     # the best one, because the diffusion sampling dominates an evaluation's cost.
     best = evaluate_run(workdir, test_samples, "test", which="best", points=("mode", "mean"))
     scores = {"best": best["mode"], "best_mean": best["mean"]}
-    last_step = load_run(workdir, which="last")[2]
+    ck = Checkpointer(workdir)
+    try:
+        last_step = ck.latest_step("last")
+    finally:
+        ck.close()
     if last_step == best["mode"]["checkpoint"]["step"]:
         scores["last"] = {**best["mode"], "checkpoint": {"which": "last", "step": last_step}}
     else:
@@ -240,6 +245,7 @@ def run_dataset(name: str, args, meta) -> None:
             pre_dir = out / "runs" / overrides["pretrain"]
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
             if not (out / f"{overrides['pretrain']}.json").exists():
+                pre_ds = SampleDataset(pre_samples)
                 mse_e, nll_e = args.pretrain_epochs
                 pre_cfg = override(
                     cfg,
@@ -260,8 +266,8 @@ def run_dataset(name: str, args, meta) -> None:
                         **meta,
                         "config": to_dict(pre_cfg),
                         "data": args.pretrain_data or "bundled SUMO",
-                        "data_t0_stride": args.pretrain_t0_stride or pre_cfg.data.t0_stride,
-                        "data_train_windows": SampleDataset(pre_samples).num_samples("train"),
+                        "data_t0_stride": pre_ds.data_config.t0_stride,
+                        "data_train_windows": pre_ds.num_samples("train"),
                     },
                     test_samples=samples,
                 )

@@ -63,12 +63,7 @@ def _load_config(args):
     from cdstraj_jax.config import Config, load_config, override
 
     if args.config:
-        cfg = load_config(args.config, args.set or [])
-        if not isinstance(cfg, Config):  # e.g. a simulation scenario (configs/sumo_*.py)
-            raise InputError(
-                args.config, f"get_config() returns a {type(cfg).__name__}, not a model Config"
-            )
-        return cfg
+        return load_config(args.config, args.set or [])
     return override(Config(), args.set or [])
 
 

@@ -385,12 +385,17 @@ def _set(obj, parts, value, key):
     return dataclasses.replace(obj, **{parts[0]: _set(child, parts[1:], value, key)})
 
 
-def load_config(path: str | os.PathLike, overrides=()) -> Config:
+def load_config(path: str | os.PathLike, overrides=(), *, kind: type = Config):
     """Loads ``get_config()`` from a config file in ``configs/`` and applies overrides.
 
-    Most config files return a :class:`Config`; ``configs/sumo_*.py`` return the
-    :class:`~cdstraj_jax.data.simulate.SimConfig` of a simulated scenario, and the overrides
-    then name its fields.
+    Args:
+        kind: the dataclass ``get_config()`` must return: :class:`Config` for the model
+            commands, :class:`~cdstraj_jax.data.simulate.SimConfig` for a simulated scenario
+            (``configs/sumo_*.py``), whose fields the overrides then name.
+
+    Raises:
+        InputError: a missing file, no ``get_config()``, a config of another kind, an unknown
+            key or a value that does not parse.
     """
     if not os.path.exists(path):
         raise InputError(path, "config file does not exist")
@@ -399,4 +404,8 @@ def load_config(path: str | os.PathLike, overrides=()) -> Config:
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise InputError(path, "config file defines no get_config()")
-    return override(module.get_config(), list(overrides))
+    cfg = module.get_config()
+    if not isinstance(cfg, kind):
+        what = "model Config" if kind is Config else kind.__name__
+        raise InputError(path, f"get_config() returns a {type(cfg).__name__}, not a {what}")
+    return override(cfg, list(overrides))

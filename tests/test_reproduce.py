@@ -211,9 +211,22 @@ def test_full_future_split_keeps_only_windows_with_a_5s_truth():
     assert batch["fut"].shape == (4, 25, 2) and not batch["fut_mask"][2:].any()
 
 
+class LastStepIs5:
+    """A stand-in Checkpointer whose newest checkpoint is step 5."""
+
+    def __init__(self, workdir):
+        pass
+
+    def latest_step(self, which="last"):
+        return 5
+
+    def close(self):
+        pass
+
+
 def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch):
     from cdstraj_jax.evaluation import evaluate
-    from cdstraj_jax.training import loop
+    from cdstraj_jax.training import checkpoint, loop
 
     calls = []
 
@@ -239,7 +252,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
 
     monkeypatch.setattr(loop, "train", fake_train)
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
-    monkeypatch.setattr(evaluate, "load_run", lambda workdir, which: (None, None, 5))
+    monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
     result = tmp_path / "F-s0.json"
     args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
     reproduce_ngsim.train_and_score(*args)
@@ -256,6 +269,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
 
 def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monkeypatch):
     from cdstraj_jax.evaluation import evaluate
+    from cdstraj_jax.training import checkpoint
 
     (tmp_path / "run").mkdir()
     summary = {"summary": {"status": "done", "step": 5}, "train_s": 1.0, "resumed": False}
@@ -268,7 +282,7 @@ def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monke
         return {p: {"rmse_m": rmse, "checkpoint": {"which": which, "step": 5}} for p in points}
 
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
-    monkeypatch.setattr(evaluate, "load_run", lambda workdir, which: (None, None, 5))
+    monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
     result = tmp_path / "F-s0.json"
     reproduce_ngsim.train_and_score("F-s0", None, tmp_path / "run", tmp_path, result, {})
     test = json.loads(result.read_text())["test"]

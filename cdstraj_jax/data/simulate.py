@@ -246,9 +246,7 @@ def load_sim_config(
     if path is None:
         cfg = override(SimConfig(duration_s=600.0), list(overrides))
     else:
-        cfg = load_config(path, list(overrides))
-        if not isinstance(cfg, SimConfig):
-            raise InputError(path, f"get_config() returns a {type(cfg).__name__}, not a SimConfig")
+        cfg = load_config(path, list(overrides), kind=SimConfig)
     if seed is not None:
         cfg = dataclasses.replace(cfg, seed=seed)
     if duration_s is not None:
