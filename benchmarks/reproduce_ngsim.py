@@ -39,13 +39,14 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from cdstraj_jax import provenance
 
 REPO = Path(__file__).resolve().parents[1]
 DATASETS = {
@@ -305,7 +306,6 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
     hashes = "#" * level
     if not res:
         return [f"{hashes} {name}: not run yet", ""]
-    any_rec = next(iter(res.values()))
     cv = res.get("cv")
     lines = []
     sizes = cv["test"]["best"] if cv else None
@@ -439,10 +439,11 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
     if runs:
         total = sum(r["train_s"] + r.get("eval_s", 0) for r in runs)
         commits = sorted({r["commit"] for r in runs})
+        machines = sorted({r["machine"] for r in runs})
         lines += [
             f"{len(runs)} trainings, {total / 60:.0f} min of training + evaluation in all; "
             f"commit(s) {', '.join(f'`{c}`' for c in commits)}; "
-            f"{any_rec['machine']}.",
+            f"{'; '.join(machines)}.",
             "",
         ]
     return lines
@@ -550,7 +551,8 @@ def main(argv=None):
     if not args.render_only:
         meta = {
             "commit": commit(),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+            "machine": provenance.machine(),
+            "software": provenance.software(),
             "date": time.strftime("%Y-%m-%d"),
             "sets": args.set,
         }

@@ -31,13 +31,13 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from cdstraj_jax import provenance
 
 REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- schedules:begin -->", "<!-- schedules:end -->"
@@ -241,7 +241,13 @@ def main(argv=None):
             if k not in done:
                 if run is None:
                     run = load_run(workdir, which="last")[:2]
-                r = {"schedule": sched, "method": method, "steps": int(steps), "commit": head}
+                r = {
+                    "schedule": sched,
+                    "method": method,
+                    "steps": int(steps),
+                    "commit": head,
+                    "machine": provenance.machine(),
+                }
                 r |= score(*run, data, method, int(steps), args.seed)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
@@ -254,7 +260,7 @@ def main(argv=None):
         "epochs": args.finetune_epochs,
         "clip": args.clip_x0,
         "commit": ", ".join(sorted({r.get("commit", "unrecorded") for r in rows})),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+        "machine": "; ".join(sorted({r.get("machine", "unrecorded machine") for r in rows})),
     }
     if args.plot:
         plot_rows(rows, args.plot)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import sys
 
+import jax
 import numpy as np
 import pytest
 
+from cdstraj_jax import provenance
 from tests.conftest import REPO
 
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -83,6 +85,16 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
     assert "mixture-mean" not in text  # old records have no best_mean score
 
 
+def test_render_names_every_machine_the_runs_came_from():
+    res = {
+        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
+        "F-s1": fake_record("F-s1", [0.7, 1.2, 2.2, 3.2, 7.0], seed=1),
+    }
+    res["F-s1"]["machine"] = "x86_64, AMD EPYC, 2 CPU cores"
+    footer = [x for x in reproduce_ngsim.render_dataset("us101", res) if "trainings" in x]
+    assert footer and footer[0].endswith("; test machine; x86_64, AMD EPYC, 2 CPU cores.")
+
+
 def test_render_adds_the_mixture_mean_row_and_the_overrides():
     res = {
         "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
@@ -154,6 +166,8 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
     assert set(recs) == {"cv", "ca", "F-s0", "A-s0"}
     assert recs["A-s0"]["config"]["model"]["use_diffusion"] is False
     assert recs["F-s0"]["config"]["data"]["t0_stride"] == 20
+    assert recs["F-s0"]["machine"] == provenance.machine()
+    assert recs["F-s0"]["software"]["jax"] == jax.__version__
     for r in ("F-s0", "A-s0"):
         rmse = [recs[r]["test"]["best"]["rmse_m"][h] for h in reproduce_ngsim.HORIZONS]
         assert all(np.isfinite(rmse)) and rmse == sorted(rmse)  # errors grow with horizon
@@ -185,6 +199,7 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
     assert np.isfinite(rows[0]["rmse_5s_m"]) and rows[0]["seconds"] > 0
     # the clip (5 units = 25 m by default) keeps the cosine units near their neighbours
     assert rows[0]["nbr_min_fde_m"] < 60.0
+    assert rows[0]["machine"] == provenance.machine()
     cfg = json.loads((us / "schedules" / "cosine" / "config.json").read_text())
     assert cfg["diffusion"]["schedule"] == "cosine" and cfg["diffusion"]["clip_x0"] == 5.0
     assert cfg["train"]["init_from"].endswith("F-s0")
