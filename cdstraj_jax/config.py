@@ -216,6 +216,10 @@ class TrainConfig:
         best_metric: the validation metric (lower is better) that picks the best checkpoint.
         early_stopping_patience: stop after this many validations without a new best
             (None: never).
+        early_stopping_per_stage: the patience counts only the current stage's
+            validations, so every stage trains at least ``patience`` epochs (or all of its
+            epochs) even when an earlier stage holds the best checkpoint; the best
+            checkpoint is still the best over all validations.
         tensorboard: also write TensorBoard event files.
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
@@ -247,6 +251,7 @@ class TrainConfig:
     val_num_units: int = 4
     best_metric: str = "val_rmse_mean_m"
     early_stopping_patience: int | None = None
+    early_stopping_per_stage: bool = True
     tensorboard: bool = True
     init_from: str | None = None
 

@@ -266,3 +266,31 @@ def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
     with pytest.raises(InputError, match="init_from.*encoder_dim"):
         loop.train(other, tmp_path / "new", samples, progress=False)
     assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize(("per_stage", "epochs_run"), [(True, 4), (False, 3)])
+def test_early_stopping_patience_counts_within_a_stage(
+    tmp_path, samples, monkeypatch, per_stage, epochs_run
+):
+    # Validation gets worse after the first MSE epoch. Counted across stages, patience 2 stops
+    # after the first NLL epoch; counted per stage, the NLL stage trains to its end.
+    scripted = iter([1.0, 2.0, 3.0, 4.0])
+
+    def fake_eval(*args, **kwargs):
+        return {"rmse_mean_m": next(scripted)}
+
+    monkeypatch.setattr(loop, "evaluate_params", fake_eval)
+    tc = dataclasses.replace(
+        CFG.train,
+        mse_epochs=2,
+        nll_epochs=2,
+        early_stopping_patience=2,
+        early_stopping_per_stage=per_stage,
+        tensorboard=False,
+    )
+    out = loop.train(dataclasses.replace(CFG, train=tc), tmp_path / "r", samples, progress=False)
+    records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in records if r["kind"] == "epoch"]
+    assert [r["epoch"] for r in epochs] == list(range(1, epochs_run + 1))
+    assert out["status"] == ("done" if per_stage else "early_stopped")
+    assert out["best"]["val_rmse_mean_m"] == 1.0  # the MSE-stage checkpoint stays the best
