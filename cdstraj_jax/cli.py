@@ -177,7 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--overwrite", action="store_true", help="replace an existing directory")
     w.set_defaults(func=cmd_windows)
 
-    i = sub.add_parser("inspect", help="summarise a track table or a sample directory")
+    i = sub.add_parser(
+        "inspect", help="summarise a track table, a sample directory or a training run"
+    )
     i.add_argument("path")
     i.set_defaults(func=cmd_inspect)
 

@@ -124,3 +124,18 @@ def test_convert_real_commonroad(tmp_path, commonroad_ngsim, capsys):
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["scenes"] == 6 and out.exists()
+
+
+def test_inspect_names_the_bad_line_of_a_runs_metrics_log(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"train": {"mse_epochs": 1, "nll_epochs": 1}}))
+    good = {"kind": "epoch", "epoch": 1, "stage": "mse", "step": 3, "val_rmse_mean_m": 2.5}
+    (run / "metrics.jsonl").write_text(json.dumps(good) + "\n{not json\n")
+    assert main(["inspect", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "metrics.jsonl" in err and "line 2: not JSON" in err and len(err.splitlines()) == 1
+    (run / "metrics.jsonl").write_text(json.dumps(good) + "\n")
+    assert main(["inspect", str(run)]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["best"]["val_rmse_mean_m"] == 2.5 and s["epochs_run"] == 1 and s["stopped_early"]

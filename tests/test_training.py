@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 
+from cdstraj_jax.cli import main
 from cdstraj_jax.config import DataConfig, TrainConfig
 from cdstraj_jax.data.dataset import write_samples
 from cdstraj_jax.data.schema import concat_tracks
@@ -270,7 +271,7 @@ def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
 
 @pytest.mark.parametrize(("per_stage", "epochs_run"), [(True, 4), (False, 3)])
 def test_early_stopping_patience_counts_within_a_stage(
-    tmp_path, samples, monkeypatch, per_stage, epochs_run
+    tmp_path, samples, monkeypatch, capsys, per_stage, epochs_run
 ):
     # Validation gets worse after the first MSE epoch. Counted across stages, patience 2 stops
     # after the first NLL epoch; counted per stage, the NLL stage trains to its end.
@@ -294,3 +295,10 @@ def test_early_stopping_patience_counts_within_a_stage(
     assert [r["epoch"] for r in epochs] == list(range(1, epochs_run + 1))
     assert out["status"] == ("done" if per_stage else "early_stopped")
     assert out["best"]["val_rmse_mean_m"] == 1.0  # the MSE-stage checkpoint stays the best
+    # `cdstraj inspect WORKDIR` reads the same history back.
+    assert main(["inspect", str(tmp_path / "r")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["epochs_run"] == epochs_run and summary["planned_epochs"] == 4
+    assert summary["stopped_early"] is (not per_stage)
+    assert (summary["best"]["epoch"], summary["best"]["stage"]) == (1, "mse")
+    assert [e["stage"] for e in summary["epochs"]] == ["mse", "mse", "nll", "nll"][:epochs_run]

@@ -60,7 +60,11 @@ def make_windows(
 
 
 def inspect(path: str | os.PathLike) -> dict:
-    """A summary of a track table (a Parquet file) or of a sample directory."""
+    """A summary of a track table (a Parquet file), a sample directory or a training run."""
+    from cdstraj_jax.training.summary import is_run, summarize_run
+
+    if is_run(path):
+        return summarize_run(path)
     if os.path.isdir(path):
         return summarize_samples(path)
     if not os.path.exists(path):
