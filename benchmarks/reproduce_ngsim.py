@@ -223,6 +223,26 @@ def fmt_row(result: dict) -> str:
     return " / ".join("–" if r[h] is None else f"{r[h]:.2f}" for h in HORIZONS)
 
 
+def is_cached(path: Path, config: dict) -> bool:
+    """Whether ``path`` holds a finished run of ``config``; exits (status 2) if it holds a run
+    of another config, which would otherwise be reported as this command's result."""
+    from cdstraj_jax.config import config_diff
+
+    if not path.exists():
+        return False
+    diff = config_diff(json.loads(path.read_text()).get("config", {}), config)
+    if diff:
+        key, (was, now) = next(iter(diff.items()))
+        print(
+            f"error: {path}: cached run was trained with another config ('{key}': {was!r} "
+            f"there, {now!r} now; {len(diff)} difference(s)); use another --out, or --set "
+            "the values it was trained with",
+            file=sys.stderr,
+        )
+        sys.exit(2)
+    return True
+
+
 def run_dataset(name: str, args, meta) -> None:
     from cdstraj_jax.config import load_config, override, to_dict
     from cdstraj_jax.data.dataset import SampleDataset
@@ -239,24 +259,29 @@ def run_dataset(name: str, args, meta) -> None:
             path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
     for run_name, overrides in experiments(args):
         result_path = out / f"{run_name}.json"
-        if result_path.exists():
-            continue
         cfg = run_config(base, overrides)
         if "pretrain" in overrides:
             pre_dir = out / "runs" / overrides["pretrain"]
+            cfg_now = override(cfg, [f"train.init_from={pre_dir}"])
+        else:
+            cfg_now = cfg
+        if is_cached(result_path, to_dict(cfg_now)):
+            continue
+        if "pretrain" in overrides:
+            pre_dir = out / "runs" / overrides["pretrain"]
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
-            if not (out / f"{overrides['pretrain']}.json").exists():
+            mse_e, nll_e = args.pretrain_epochs
+            pre_cfg = override(
+                cfg,
+                [
+                    "train.early_stopping_patience=null",
+                    f"train.mse_epochs={mse_e}",
+                    f"train.nll_epochs={nll_e}",
+                ],
+            )
+            pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
+            if not is_cached(out / f"{overrides['pretrain']}.json", to_dict(pre_cfg)):
                 pre_ds = SampleDataset(pre_samples)
-                mse_e, nll_e = args.pretrain_epochs
-                pre_cfg = override(
-                    cfg,
-                    [
-                        "train.early_stopping_patience=null",
-                        f"train.mse_epochs={mse_e}",
-                        f"train.nll_epochs={nll_e}",
-                    ],
-                )
-                pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
                 train_and_score(
                     overrides["pretrain"],
                     pre_cfg,

@@ -17,7 +17,7 @@ For the raw NGSIM files (``cdstraj convert ngsim``) set ``data.split_scenes`` to
 (e.g. ``--set 'data.split_scenes=null'`` for the hashed 70/10/20 split).
 """
 
-from cdstraj_jax.config import Config, DataConfig, TrainConfig
+from cdstraj_jax.config import Config, DataConfig, ModelConfig, TrainConfig
 
 US101_SPLIT = (
     (
@@ -57,6 +57,10 @@ def get_config() -> Config:
     return Config(
         name="ngsim",
         data=DataConfig(t0_stride=2, eval_t0_stride=1, split_scenes=US101_SPLIT),
+        # The constant-velocity base from the last history step: on these scenes it beats
+        # the 3-frame average on every split (benchmarks/cv_lookback.py), and fine-tuned from
+        # SUMO it won on validation at both seeds tried (docs/results.md).
+        model=ModelConfig(cv_lookback_frames=1),
         train=TrainConfig(
             batch_size=64,
             learning_rate=1e-3,

@@ -360,3 +360,20 @@ def test_render_names_a_simulated_pretraining_table():
     )
     res["sumo-pretrain"]["data"] = "bundled SUMO"
     assert "pre-training data" not in "\n".join(reproduce_ngsim.render_dataset("us101", res))
+
+
+def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys):
+    from cdstraj_jax.config import Config, override, to_dict
+
+    cfg = to_dict(Config())
+    path = tmp_path / "F-s0.json"
+    assert not reproduce_ngsim.is_cached(path, cfg)
+    path.write_text(json.dumps({"name": "F-s0", "config": cfg}))
+    assert reproduce_ngsim.is_cached(path, cfg)
+    other = to_dict(override(Config(), ["model.cv_lookback_frames=1"]))
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.is_cached(path, other)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert str(path) in err and "'model.cv_lookback_frames': 3 there, 1 now" in err
+    assert "\n" not in err
