@@ -302,3 +302,36 @@ def test_early_stopping_patience_counts_within_a_stage(
     assert summary["stopped_early"] is (not per_stage)
     assert (summary["best"]["epoch"], summary["best"]["stage"]) == (1, "mse")
     assert [e["stage"] for e in summary["epochs"]] == ["mse", "mse", "nll", "nll"][:epochs_run]
+
+
+def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, samples, monkeypatch):
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    values = {"a": iter([1.0, 2.0, 3.0, 4.0]), "b": iter([1.0, 2.0, 3.0, 4.0])}
+
+    def fake_eval(*args, **kwargs):
+        return {"rmse_mean_m": next(values[current])}
+
+    monkeypatch.setattr(loop, "evaluate_params", fake_eval)
+    tc = dataclasses.replace(
+        CFG.train,
+        mse_epochs=2,
+        nll_epochs=2,
+        early_stopping_patience=2,
+        early_stopping_per_stage=False,
+        tensorboard=False,
+    )
+    cfg = dataclasses.replace(CFG, train=tc)
+    current = "a"
+    full = loop.train(cfg, tmp_path / "a", samples, progress=False)
+    assert full["status"] == "early_stopped"
+    # Interrupted one step into epoch 3, after a new best and one stale validation: the
+    # resume must remember the stale one, or it trains an epoch more.
+    per_epoch = SampleDataset(samples).num_batches("train", tc.batch_size)
+    current = "b"
+    part = loop.train(
+        cfg, tmp_path / "b", samples, progress=False, stop_after_steps=2 * per_epoch + 1
+    )
+    assert part["status"] == "interrupted"
+    again = loop.train(cfg, tmp_path / "b", samples, progress=False, resume=True)
+    assert (again["status"], again["step"]) == (full["status"], full["step"])

@@ -353,10 +353,13 @@ def train(
         state = init_from_run(state, optimizer, tc.init_from)
     prepare_workdir(workdir, cfg, resume=resume)
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
-    epoch, start_batch = 0, 0
+    epoch, start_batch, stale = 0, 0, 0  # stale: validations since the last new best
     if resume:
         state, meta = ckpt.restore(state)
         epoch, start_batch = int(meta["epoch"]), int(meta["batch"])
+        # Early stopping continues where it was, so a resumed run stops where an
+        # uninterrupted one would (checkpoints from before it was saved restart at 0).
+        stale = int(meta.get("stale", 0))
     base_key = jax.random.key(tc.seed)
     # Step keys are fold_in(base_key, step); validation draws from a stream no step reaches.
     val_key = jax.random.fold_in(base_key, np.uint32(2**32 - 1))
@@ -377,7 +380,6 @@ def train(
             dynamic_ncols=True,
         )
     status, t_last, n_last = "done", time.perf_counter(), int(state.step)
-    stale = 0  # validations since the last new best
     step_i = int(state.step)
 
     def meta_at(e, b):
@@ -386,6 +388,7 @@ def train(
             "batch": b,
             "step": step_i,
             "stage": stage_of_epoch(cfg, min(e, epochs - 1)),
+            "stale": stale,
         }
 
     try:
@@ -453,13 +456,14 @@ def train(
                     rec = {"kind": "epoch", "step": step_i, "epoch": epoch, "stage": stage}
                     rec.update({f"val_{k}": v for k, v in val.items()})
                     log.write(rec)
-                    ckpt.save(step_i, state, meta_at(epoch, 0))
                     metric = rec.get(tc.best_metric)
                     if metric is not None and math.isfinite(metric):
                         if ckpt.save_best(step_i, state, meta_at(epoch, 0), metric, tc.best_metric):
                             stale = 0
                         else:
                             stale += 1
+                    # After the patience update, so that a resume from here counts it.
+                    ckpt.save(step_i, state, meta_at(epoch, 0))
                     patience = tc.early_stopping_patience
                     if patience is not None and stale >= patience and epoch < epochs:
                         status = "early_stopped"
