@@ -269,18 +269,18 @@ def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
     assert not (tmp_path / "new").exists()
 
 
-@pytest.mark.parametrize(("per_stage", "epochs_run"), [(True, 4), (False, 3)])
-def test_early_stopping_patience_counts_within_a_stage(
-    tmp_path, samples, monkeypatch, capsys, per_stage, epochs_run
-):
-    # Validation gets worse after the first MSE epoch. Counted across stages, patience 2 stops
-    # after the first NLL epoch; counted per stage, the NLL stage trains to its end.
-    scripted = iter([1.0, 2.0, 3.0, 4.0])
+def scripted_validation(monkeypatch, *, per_stage: bool):
+    """2 MSE + 2 NLL epochs, patience 2, and a validation that only gets worse after the
+    first epoch (1, 2, 3, 4 m); each call to the returned ``restart`` replays it from 1 m."""
+    state = {}
 
-    def fake_eval(*args, **kwargs):
-        return {"rmse_mean_m": next(scripted)}
+    def restart():
+        state["values"] = iter([1.0, 2.0, 3.0, 4.0])
 
-    monkeypatch.setattr(loop, "evaluate_params", fake_eval)
+    restart()
+    monkeypatch.setattr(
+        loop, "evaluate_params", lambda *a, **k: {"rmse_mean_m": next(state["values"])}
+    )
     tc = dataclasses.replace(
         CFG.train,
         mse_epochs=2,
@@ -289,7 +289,17 @@ def test_early_stopping_patience_counts_within_a_stage(
         early_stopping_per_stage=per_stage,
         tensorboard=False,
     )
-    out = loop.train(dataclasses.replace(CFG, train=tc), tmp_path / "r", samples, progress=False)
+    return dataclasses.replace(CFG, train=tc), restart
+
+
+@pytest.mark.parametrize(("per_stage", "epochs_run"), [(True, 4), (False, 3)])
+def test_early_stopping_patience_counts_within_a_stage(
+    tmp_path, samples, monkeypatch, capsys, per_stage, epochs_run
+):
+    # Counted across stages, patience 2 stops after the first NLL epoch; counted per stage,
+    # the NLL stage trains to its end.
+    cfg, _ = scripted_validation(monkeypatch, per_stage=per_stage)
+    out = loop.train(cfg, tmp_path / "r", samples, progress=False)
     records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     epochs = [r for r in records if r["kind"] == "epoch"]
     assert [r["epoch"] for r in epochs] == list(range(1, epochs_run + 1))
@@ -307,28 +317,13 @@ def test_early_stopping_patience_counts_within_a_stage(
 def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, samples, monkeypatch):
     from cdstraj_jax.data.dataset import SampleDataset
 
-    values = {"a": iter([1.0, 2.0, 3.0, 4.0]), "b": iter([1.0, 2.0, 3.0, 4.0])}
-
-    def fake_eval(*args, **kwargs):
-        return {"rmse_mean_m": next(values[current])}
-
-    monkeypatch.setattr(loop, "evaluate_params", fake_eval)
-    tc = dataclasses.replace(
-        CFG.train,
-        mse_epochs=2,
-        nll_epochs=2,
-        early_stopping_patience=2,
-        early_stopping_per_stage=False,
-        tensorboard=False,
-    )
-    cfg = dataclasses.replace(CFG, train=tc)
-    current = "a"
+    cfg, restart = scripted_validation(monkeypatch, per_stage=False)
     full = loop.train(cfg, tmp_path / "a", samples, progress=False)
     assert full["status"] == "early_stopped"
     # Interrupted one step into epoch 3, after a new best and one stale validation: the
     # resume must remember the stale one, or it trains an epoch more.
-    per_epoch = SampleDataset(samples).num_batches("train", tc.batch_size)
-    current = "b"
+    per_epoch = SampleDataset(samples).num_batches("train", cfg.train.batch_size)
+    restart()
     part = loop.train(
         cfg, tmp_path / "b", samples, progress=False, stop_after_steps=2 * per_epoch + 1
     )
