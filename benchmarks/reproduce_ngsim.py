@@ -260,15 +260,13 @@ def run_dataset(name: str, args, meta) -> None:
     for run_name, overrides in experiments(args):
         result_path = out / f"{run_name}.json"
         cfg = run_config(base, overrides)
-        if "pretrain" in overrides:
-            pre_dir = out / "runs" / overrides["pretrain"]
-            cfg_now = override(cfg, [f"train.init_from={pre_dir}"])
-        else:
-            cfg_now = cfg
-        if is_cached(result_path, to_dict(cfg_now)):
+        pre = overrides.get("pretrain")
+        pre_dir = out / "runs" / pre if pre else None
+        # What the run trains: fine-tuning starts from the pre-training's best checkpoint.
+        run_cfg = override(cfg, [f"train.init_from={pre_dir}"]) if pre else cfg
+        if is_cached(result_path, to_dict(run_cfg)):
             continue
-        if "pretrain" in overrides:
-            pre_dir = out / "runs" / overrides["pretrain"]
+        if pre:
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
             mse_e, nll_e = args.pretrain_epochs
             pre_cfg = override(
@@ -280,14 +278,14 @@ def run_dataset(name: str, args, meta) -> None:
                 ],
             )
             pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
-            if not is_cached(out / f"{overrides['pretrain']}.json", to_dict(pre_cfg)):
+            if not is_cached(out / f"{pre}.json", to_dict(pre_cfg)):
                 pre_ds = SampleDataset(pre_samples)
                 train_and_score(
-                    overrides["pretrain"],
+                    pre,
                     pre_cfg,
                     pre_dir,
                     pre_samples,
-                    out / f"{overrides['pretrain']}.json",
+                    out / f"{pre}.json",
                     {
                         **meta,
                         "config": to_dict(pre_cfg),
@@ -297,9 +295,8 @@ def run_dataset(name: str, args, meta) -> None:
                     },
                     test_samples=samples,
                 )
-            cfg = override(cfg, [f"train.init_from={pre_dir}"])
-        rec_meta = {**meta, "overrides": overrides, "config": to_dict(cfg)}
-        train_and_score(run_name, cfg, out / "runs" / run_name, samples, result_path, rec_meta)
+        rec_meta = {**meta, "overrides": overrides, "config": to_dict(run_cfg)}
+        train_and_score(run_name, run_cfg, out / "runs" / run_name, samples, result_path, rec_meta)
 
 
 # --------------------------------------------------------------------------------------------

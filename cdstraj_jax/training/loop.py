@@ -395,12 +395,12 @@ def train(
         with _Interrupt() as interrupt:
             while epoch < epochs:
                 stage = stage_of_epoch(cfg, epoch)
-                if tc.early_stopping_per_stage and epoch > 0:
-                    # The NLL stage changes the objective, and its first epoch usually scores
-                    # worse than the MSE stage's best; counting those validations against
-                    # the new stage would stop it before its σ has trained.
-                    if stage != stage_of_epoch(cfg, epoch - 1):
-                        stale = 0
+                # The NLL stage changes the objective, and its first epoch usually scores
+                # worse than the MSE stage's best; counting those validations against the
+                # new stage would stop it before its σ has trained.
+                new_stage = epoch > 0 and stage != stage_of_epoch(cfg, epoch - 1)
+                if tc.early_stopping_per_stage and new_stage:
+                    stale = 0
                 for b, batch in train_batch(ds, cfg, epoch, start_batch):
                     state, metrics = steps[stage](state, _device_batch(batch, mesh), base_key)
                     step_i += 1

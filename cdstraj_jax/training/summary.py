@@ -13,9 +13,10 @@ import os
 from pathlib import Path
 
 from cdstraj_jax.errors import InputError
+from cdstraj_jax.evaluation.metrics import HORIZONS_S
 
 METRICS = "metrics.jsonl"
-HORIZONS = ("1s", "2s", "3s", "4s", "5s")
+HORIZONS = tuple(f"{s}s" for s in HORIZONS_S)  # the keys of the logged val_rmse_{h}_m
 
 
 def is_run(path: str | os.PathLike) -> bool:
