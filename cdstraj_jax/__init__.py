@@ -10,7 +10,8 @@ tools and the CLI start without loading JAX):
   :func:`write_samples`, :class:`SampleDataset`, :func:`mirror_batch`
 * diffusion: :mod:`diffusion` (``make_schedule``, ``q_sample``, ``sample``, ``eps_loss``, ...)
 * model: :func:`init`, :func:`apply`, :func:`predict`, :class:`Outputs`
-* training and evaluation: :func:`train`, :func:`evaluate_run`, :class:`MetricAccumulator`
+* training and evaluation: :func:`train`, :func:`evaluate_run`, :class:`MetricAccumulator`,
+  :func:`compare_predictors` (vehicle-clustered bootstrap intervals)
 """
 
 import importlib
@@ -41,6 +42,7 @@ _LAZY = {
     "train": ("cdstraj_jax.training.loop", "train"),
     "evaluate_run": ("cdstraj_jax.evaluation.evaluate", "evaluate_run"),
     "MetricAccumulator": ("cdstraj_jax.evaluation.metrics", "MetricAccumulator"),
+    "compare_predictors": ("cdstraj_jax.evaluation.evaluate", "compare_predictors"),
 }
 
 

@@ -106,6 +106,30 @@ def cmd_evaluate(args):
         print(format_summary(result))
 
 
+def cmd_compare(args):
+    import json
+
+    from cdstraj_jax.evaluation.evaluate import compare_predictors
+    from cdstraj_jax.evaluation.significance import format_comparison
+
+    result = compare_predictors(
+        args.a,
+        args.b,
+        args.data,
+        args.split,
+        resamples=args.resamples,
+        bootstrap_seed=args.bootstrap_seed,
+        level=args.level,
+        which=args.checkpoint,
+        seed=args.seed,
+        point=args.point,
+        num_samples=args.samples,
+        method=args.method,
+        num_inference_steps=args.inference_steps,
+    )
+    print(json.dumps(result) if args.json else format_comparison(result))
+
+
 def cmd_predict(args):
     from cdstraj_jax.data.pipeline import format_summary
     from cdstraj_jax.evaluation.predict import predict_run
@@ -237,6 +261,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
+
+    cp = sub.add_parser(
+        "compare",
+        help="RMSE of A against B at 1-5 s with vehicle-clustered bootstrap intervals",
+    )
+    cp.add_argument("a", help="a training run's workdir, or a baseline: cv, ca")
+    cp.add_argument("b", help="the reference: a workdir or a baseline (e.g. cv)")
+    cp.add_argument("--data", required=True, help="sample directory")
+    cp.add_argument("--split", default="test", choices=("train", "val", "test"))
+    cp.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    cp.add_argument("--seed", type=int, default=0, help="seed of the diffusion sampling")
+    cp.add_argument("--samples", type=int, help="K diffusion units per neighbour")
+    cp.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
+    cp.add_argument("--inference-steps", type=int, help="reverse steps")
+    cp.add_argument("--point", default="mode", choices=("mode", "mean"), help="as in evaluate")
+    cp.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
+    cp.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the resampling")
+    cp.add_argument("--level", type=float, default=0.95, help="coverage of the intervals")
+    cp.add_argument("--json", action="store_true", help="print one JSON object")
+    cp.set_defaults(func=cmd_compare)
 
     pr = sub.add_parser("predict", help="write a run's predictions for a split to Parquet")
     add_run_args(pr)

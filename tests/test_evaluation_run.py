@@ -177,5 +177,40 @@ def test_cli_point_choices_are_the_evaluators_points():
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    point = next(a for a in sub.choices["evaluate"]._actions if a.dest == "point")
-    assert tuple(point.choices) == tuple(POINTS)
+    for cmd in ("evaluate", "compare"):
+        point = next(a for a in sub.choices[cmd]._actions if a.dest == "point")
+        assert tuple(point.choices) == tuple(POINTS), cmd
+
+
+def test_compare_a_run_with_cv_scores_what_evaluate_scores(run, capsys):
+    data = ["--data", str(run / "samples"), "--split", "test"]
+    assert main(["evaluate", "--workdir", str(run / "run"), *data, "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert main(["evaluate", "--baseline", "cv", *data, "--json"]) == 0
+    cv = json.loads(capsys.readouterr().out)
+    assert main(["compare", str(run / "run"), "cv", *data, "--resamples", "200", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["windows"] == ev["samples"] and r["resamples"] == 200
+    for h, v in r["horizons"].items():
+        if v is None:
+            assert ev["rmse_m"][h] is None
+            continue
+        assert v["rmse_a_m"] == pytest.approx(ev["rmse_m"][h], rel=1e-6), h
+        assert v["rmse_b_m"] == pytest.approx(cv["rmse_m"][h], rel=1e-6), h
+        assert v["windows"] == ev["valid_points_by_horizon"][h]
+        assert v["rmse_a_ci_m"][0] <= v["rmse_a_m"] <= v["rmse_a_ci_m"][1], h
+        if v["rmse_b_m"] > 0:
+            assert v["gain"] == pytest.approx(1 - v["rmse_a_m"] / v["rmse_b_m"])
+            assert v["gain_ci"][0] <= v["gain_ci"][1] and 0 <= v["p_gain_le_0"] <= 1
+    # The text form names both sides and has one row per horizon.
+    assert main(["compare", str(run / "run"), "cv", *data, "--resamples", "50"]) == 0
+    text = capsys.readouterr().out
+    assert "A: " + str(run / "run") in text and "B: cv" in text
+    assert sum(line.startswith(("1s", "2s", "3s", "4s", "5s")) for line in text.splitlines()) == 5
+
+
+def test_compare_refuses_what_is_neither_a_run_nor_a_baseline(run, tmp_path, capsys):
+    bogus = tmp_path / "nope"
+    assert main(["compare", str(bogus), "cv", "--data", str(run / "samples")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(bogus) in err and "config.json" in err

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import jax
@@ -49,6 +50,40 @@ def mixture_mean(outputs: model.Outputs) -> np.ndarray:
 
 POINTS = {"mode": best_mode, "mean": mixture_mean}
 """The point predictions RMSE/ADE/FDE can score (``point=``)."""
+
+
+def predicted_batches(
+    params,
+    ds: SampleDataset,
+    cfg: Config,
+    split: str,
+    key: jax.Array,
+    *,
+    num_samples: int | None = None,
+    method: str | None = None,
+    num_inference_steps: int | None = None,
+    batch_size: int | None = None,
+    max_batches: int | None = None,
+) -> Iterator[tuple[dict, model.Outputs]]:
+    """Yields ``(batch, outputs)`` over ``split`` in file order (padded batches).
+
+    Batch ``i`` is predicted with ``fold_in(key, i)``, so the same key gives the same
+    predictions in :func:`evaluate_points` and :func:`run_errors`.
+    """
+    bs = batch_size or cfg.train.eval_batch_size
+    for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
+        if max_batches is not None and i >= max_batches:
+            break
+        out = model.predict(
+            params,
+            batch,
+            jax.random.fold_in(key, i),
+            num_samples=num_samples,
+            method=method,
+            num_inference_steps=num_inference_steps,
+            return_units=True,
+        )
+        yield batch, out
 
 
 def evaluate_points(
@@ -91,20 +126,19 @@ def evaluate_points(
             None,
             f"--point {unknown[0] if unknown else '(none)'}: unknown (known: {', '.join(POINTS)})",
         )
-    bs = batch_size or cfg.train.eval_batch_size
     accs = {p: MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz) for p in points}
-    for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
-        if max_batches is not None and i >= max_batches:
-            break
-        out = model.predict(
-            params,
-            batch,
-            jax.random.fold_in(key, i),
-            num_samples=num_samples,
-            method=method,
-            num_inference_steps=num_inference_steps,
-            return_units=True,
-        )
+    for batch, out in predicted_batches(
+        params,
+        ds,
+        cfg,
+        split,
+        key,
+        num_samples=num_samples,
+        method=method,
+        num_inference_steps=num_inference_steps,
+        batch_size=batch_size,
+        max_batches=max_batches,
+    ):
         nll = np.asarray(point_nll(out, jnp.asarray(batch["fut"])))
         lat_pred = lon_pred = None
         if out.lat_log_probs is not None:
@@ -160,16 +194,23 @@ def evaluate_params(
     return evaluate_points(params, ds, cfg, split, key, (point,), **kwargs)[point]
 
 
+def baseline_batches(
+    name: str, ds: SampleDataset, cfg: Config, split: str, *, batch_size: int = 1024
+) -> Iterator[tuple[dict, np.ndarray]]:
+    """Yields ``(batch, pred [B, F, 2])`` of the ``cv`` / ``ca`` baseline over ``split``."""
+    if name not in BASELINES:
+        raise InputError(None, f"--baseline {name}: unknown (known: {', '.join(BASELINES)})")
+    dt = 1.0 / cfg.data.sample_hz
+    for batch in ds.batches(split, batch_size, shuffle=False, pad=False):
+        yield batch, baseline_predict(name, batch["hist"], cfg.data.fut_len, dt)
+
+
 def evaluate_baseline(
     name: str, ds: SampleDataset, cfg: Config, split: str, *, batch_size: int = 1024
 ) -> dict:
     """Nested metrics of the ``cv`` / ``ca`` baseline on ``split`` (no NLL)."""
-    if name not in BASELINES:
-        raise InputError(None, f"--baseline {name}: unknown (known: {', '.join(BASELINES)})")
     acc = MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz)
-    dt = 1.0 / cfg.data.sample_hz
-    for batch in ds.batches(split, batch_size, shuffle=False, pad=False):
-        pred = baseline_predict(name, batch["hist"], cfg.data.fut_len, dt)
+    for batch, pred in baseline_batches(name, ds, cfg, split, batch_size=batch_size):
         acc.add(
             pred=pred,
             fut=batch["fut"],
@@ -275,3 +316,86 @@ def evaluate_run(
         for p, r in results.items()
     }
     return results[point] if points is None else results
+
+
+def predictor_errors(
+    predictor: str,
+    ds: SampleDataset,
+    split: str,
+    *,
+    which: str = "best",
+    seed: int = 0,
+    point: str = "mode",
+    num_samples: int | None = None,
+    method: str | None = None,
+    num_inference_steps: int | None = None,
+):
+    """Per-window errors (:class:`~cdstraj_jax.evaluation.significance.PointErrors`) of a
+    predictor: a physics baseline's name (``cv``, ``ca``) or a training run's workdir.
+
+    A run is predicted as :func:`evaluate_run` predicts it (key ``jax.random.key(seed)``,
+    folded per batch), so its RMSE is the one ``cdstraj evaluate`` prints with that seed.
+
+    Raises:
+        InputError: not a baseline nor a workdir, an unknown point, or incompatible data.
+    """
+    from cdstraj_jax.evaluation.significance import collect_errors
+
+    if predictor in BASELINES:
+        return collect_errors(baseline_batches(predictor, ds, Config(data=ds.data_config), split))
+    if point not in POINTS:
+        raise InputError(None, f"--point {point}: unknown (known: {', '.join(POINTS)})")
+    if not (Path(predictor) / "config.json").exists():
+        raise InputError(
+            predictor,
+            f"neither a baseline ({', '.join(BASELINES)}) nor a training workdir (no config.json)",
+        )
+    cfg, params, _ = load_run(predictor, which=which)
+    ds.check_compatible(cfg.data)
+    batches = predicted_batches(
+        params,
+        ds,
+        cfg,
+        split,
+        jax.random.key(seed),
+        num_samples=num_samples,
+        method=method,
+        num_inference_steps=num_inference_steps,
+    )
+    return collect_errors((b, POINTS[point](out)) for b, out in batches)
+
+
+def compare_predictors(
+    a: str,
+    b: str,
+    data_dir: str | os.PathLike,
+    split: str = "test",
+    *,
+    resamples: int = 2000,
+    bootstrap_seed: int = 0,
+    level: float = 0.95,
+    **predict_kwargs,
+) -> dict:
+    """What ``cdstraj compare`` prints: A against B on the same windows, with vehicle-clustered
+    bootstrap intervals (:func:`cdstraj_jax.evaluation.significance.compare`).
+
+    Args:
+        a, b: each a baseline's name (``cv``, ``ca``) or a training run's workdir.
+        resamples, bootstrap_seed, level: the bootstrap's resamples, seed and coverage.
+        **predict_kwargs: ``which``, ``seed``, ``point``, ``num_samples``, ``method`` and
+            ``num_inference_steps`` of :func:`predictor_errors`, for the runs.
+    """
+    from cdstraj_jax.evaluation.significance import compare
+
+    ds = SampleDataset(data_dir)
+    # Two runs share the sampling seed on purpose (common random numbers, as two
+    # ``cdstraj evaluate --seed`` calls would): the comparison is of the models, not the draws.
+    errors = [predictor_errors(x, ds, split, **predict_kwargs) for x in (a, b)]
+    result = compare(
+        *errors,
+        jax.random.key(bootstrap_seed),
+        sample_hz=ds.data_config.sample_hz,
+        num_resamples=resamples,
+        level=level,
+    )
+    return {"a": str(a), "b": str(b), "split": split, **result}

@@ -1,0 +1,228 @@
+"""Paired, vehicle-clustered bootstrap of the RMSE at each horizon: how sure a table cell is.
+
+The windows of one vehicle overlap (a ``t0`` every 0.1 s on validation and test), so they are
+not independent draws: on the US-101 test scenes, the 36 windows with a true position at 5 s
+come from far fewer vehicles. Resampling windows would understate the spread. The bootstrap
+here resamples whole vehicles (``(scene, agent_id)`` clusters) with replacement, and scores
+two predictors on the same resample, so the spread of their difference is the paired one.
+
+With clusters ``c``, per-horizon error sums ``S_ck = Σ_{i∈c} m_ik ‖ŷ_ik − y_ik‖²`` and counts
+``n_ck = Σ_{i∈c} m_ik``, a resample that draws cluster ``c`` ``w_c`` times scores
+
+    RMSE*(k) = sqrt( Σ_c w_c S_ck / Σ_c w_c n_ck ),
+
+which at ``w = 1`` is exactly the table's RMSE (:mod:`cdstraj_jax.evaluation.metrics`). The
+gain of A over B is ``1 − RMSE_A / RMSE_B`` (positive: A is better); its percentile interval
+and the share of resamples with ``gain ≤ 0`` are reported per horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cdstraj_jax.errors import InputError
+from cdstraj_jax.evaluation.metrics import horizon_steps
+
+
+@dataclasses.dataclass(frozen=True)
+class PointErrors:
+    """Per-window squared errors of one point predictor on one split.
+
+    Attributes:
+        sq: ``[windows, F]`` squared Euclidean error, m² (0 where ``mask`` is False).
+        mask: ``[windows, F]`` whether the step has a true position.
+        scene: ``[windows]`` scene names.
+        agent_id: ``[windows]`` target agent ids (a cluster is ``(scene, agent_id)``).
+        t0: ``[windows]`` prediction times, seconds (with scene and agent, a window's id).
+    """
+
+    sq: np.ndarray
+    mask: np.ndarray
+    scene: np.ndarray
+    agent_id: np.ndarray
+    t0: np.ndarray
+
+
+def collect_errors(batches: Iterable[tuple[dict, np.ndarray]]) -> PointErrors:
+    """Stacks ``(batch, pred)`` pairs into :class:`PointErrors`, dropping padded samples.
+
+    Args:
+        batches: each a batch of :meth:`SampleDataset.batches` and its ``[B, F, 2]`` point
+            prediction, metres.
+    """
+    parts = []
+    for batch, pred in batches:
+        keep = np.asarray(batch["sample_mask"], bool)
+        m = np.asarray(batch["fut_mask"], bool)[keep]
+        d = np.asarray(pred, np.float64)[keep] - np.asarray(batch["fut"], np.float64)[keep]
+        parts.append(
+            (
+                np.where(m, (d**2).sum(-1), 0.0),
+                m,
+                np.asarray(batch["scene"])[keep],
+                np.asarray(batch["agent_id"])[keep],
+                np.asarray(batch["t0"])[keep],
+            )
+        )
+    if not parts:
+        raise InputError(None, "no windows to score (empty split)")
+    return PointErrors(*(np.concatenate(col) for col in zip(*parts, strict=True)))
+
+
+def cluster_sums(errors: PointErrors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(cluster [windows], S [C, F], n [C, F])``: each window's cluster, per-cluster sums."""
+    keys = np.char.add(np.char.add(errors.scene.astype(str), "/"), errors.agent_id.astype(str))
+    _, cluster = np.unique(keys, return_inverse=True)
+    c = int(cluster.max()) + 1
+    s = np.zeros((c, errors.sq.shape[1]))
+    n = np.zeros_like(s)
+    np.add.at(s, cluster, errors.sq)
+    np.add.at(n, cluster, errors.mask.astype(np.float64))
+    return cluster, s, n
+
+
+@functools.cache
+def make_paired_bootstrap(num_resamples: int) -> Callable:
+    """Returns ``bootstrap(key, s_a, s_b, n) -> (rmse_a, rmse_b)``, each ``[R, F]``.
+
+    Written for one resample (draw ``C`` clusters with replacement, weight the sums), then
+    ``vmap``-ed over ``R = num_resamples`` keys and jitted once per shape. Cached per ``R``, so
+    repeated comparisons reuse one compiled function.
+
+    Args:
+        num_resamples: bootstrap resamples R.
+    """
+
+    def one(key, s_a, s_b, n):
+        c = s_a.shape[0]
+        w = jnp.bincount(jax.random.randint(key, (c,), 0, c), length=c).astype(s_a.dtype)
+        den = w @ n
+        return jnp.sqrt((w @ s_a) / den), jnp.sqrt((w @ s_b) / den)
+
+    @jax.jit
+    def bootstrap(key, s_a, s_b, n):
+        keys = jax.random.split(key, num_resamples)
+        return jax.vmap(one, in_axes=(0, None, None, None))(keys, s_a, s_b, n)
+
+    return bootstrap
+
+
+def compare(
+    errors_a: PointErrors,
+    errors_b: PointErrors,
+    key: jax.Array,
+    *,
+    sample_hz: float,
+    num_resamples: int = 2000,
+    level: float = 0.95,
+) -> dict:
+    """RMSE of A and B at 1–5 s with vehicle-clustered bootstrap intervals, and A's gain.
+
+    Args:
+        errors_a, errors_b: the two predictors on the same windows, in the same order.
+        key: the bootstrap's key.
+        sample_hz: the windows' sample rate (horizon ``k s`` is future index ``k·hz − 1``).
+        num_resamples: bootstrap resamples.
+        level: the central interval's coverage.
+
+    Returns:
+        ``{"horizons": {"1s": {...}, ...}, "windows", "clusters", "resamples", "level"}``; a
+        horizon holds ``rmse_a_m``, ``rmse_b_m`` (the point estimates), ``rmse_a_ci_m``,
+        ``rmse_b_ci_m``, ``gain`` (``1 − RMSE_A/RMSE_B``), ``gain_ci``, ``p_gain_le_0`` (the
+        share of resamples in which A is not better), ``windows`` and ``clusters`` with a true
+        position there, and ``resamples_scored`` (those that drew one of those clusters). The
+        gain's entries are ``None`` where B is exact (RMSE 0).
+
+    Raises:
+        InputError: the two do not hold the same windows.
+    """
+    same = (
+        errors_a.sq.shape == errors_b.sq.shape
+        and np.array_equal(errors_a.mask, errors_b.mask)
+        and np.array_equal(errors_a.scene, errors_b.scene)
+        and np.array_equal(errors_a.agent_id, errors_b.agent_id)
+        and np.array_equal(errors_a.t0, errors_b.t0)
+    )
+    if not same:
+        raise InputError(None, "the two predictors were not scored on the same windows")
+    if not 0.0 < level < 1.0:
+        raise InputError(None, f"level: {level} is not in (0, 1)")
+    if num_resamples < 1:
+        raise InputError(None, f"resamples: {num_resamples} is not a positive count")
+    cluster, s_a, n = cluster_sums(errors_a)
+    _, s_b, _ = cluster_sums(errors_b)
+    boot = make_paired_bootstrap(num_resamples)
+    ra, rb = (np.asarray(r, np.float64) for r in boot(key, s_a, s_b, n))
+    lo, hi = (1.0 - level) / 2.0, 1.0 - (1.0 - level) / 2.0
+
+    def ci(v):
+        return [float(np.quantile(v, lo)), float(np.quantile(v, hi))] if len(v) else None
+
+    out = {}
+    for name, k in horizon_steps(sample_hz, errors_a.sq.shape[1]).items():
+        if n[:, k].sum() == 0:
+            out[name] = None
+            continue
+        a = float(np.sqrt(s_a[:, k].sum() / n[:, k].sum()))
+        b = float(np.sqrt(s_b[:, k].sum() / n[:, k].sum()))
+        # A resample that drew no vehicle with a true position here scores nothing (NaN), and
+        # the gain is undefined where B is exact; both are left out of the intervals.
+        drew = np.isfinite(ra[:, k])
+        has_gain = drew & (rb[:, k] > 0)
+        gain = 1.0 - ra[has_gain, k] / rb[has_gain, k]
+        out[name] = {
+            "rmse_a_m": a,
+            "rmse_b_m": b,
+            "rmse_a_ci_m": ci(ra[drew, k]),
+            "rmse_b_ci_m": ci(rb[drew, k]),
+            "gain": 1.0 - a / b if b > 0 else None,
+            "gain_ci": ci(gain),
+            "p_gain_le_0": float(np.mean(gain <= 0.0)) if len(gain) else None,
+            "windows": int(n[:, k].sum()),
+            "clusters": int((n[:, k] > 0).sum()),
+            "resamples_scored": int(drew.sum()),
+        }
+    return {
+        "horizons": out,
+        "windows": int(len(cluster)),
+        "clusters": int(cluster.max()) + 1,
+        "resamples": num_resamples,
+        "level": level,
+    }
+
+
+def format_comparison(result: dict) -> str:
+    """The text ``cdstraj compare`` prints: one row per horizon."""
+    pct = int(round(100 * result["level"]))
+    lines = [
+        f"A: {result['a']}",
+        f"B: {result['b']}",
+        f"{result['split']} split: {result['windows']} windows of {result['clusters']} vehicles; "
+        f"{result['resamples']} resamples of vehicles, {pct} % intervals",
+        f"{'':4} {'windows':>8} {'vehicles':>8}  {'RMSE A (m)':>20}  {'RMSE B (m)':>20}  "
+        f"{'gain of A over B':>24}  {'P(gain<=0)':>10}",
+    ]
+    for name, h in result["horizons"].items():
+        if h is None:
+            lines.append(f"{name:4} {0:8d} {0:8d}  (no true positions)")
+            continue
+        a, b, g = h["rmse_a_ci_m"], h["rmse_b_ci_m"], h["gain_ci"]
+        if h["gain"] is None or g is None:
+            gain = f"{'(B is exact)':>24}  {'':>10}"
+        else:
+            gain = (
+                f"{100 * h['gain']:+7.1f} % [{100 * g[0]:+6.1f}, {100 * g[1]:+6.1f}]  "
+                f"{h['p_gain_le_0']:10.3f}"
+            )
+        lines.append(
+            f"{name:4} {h['windows']:8d} {h['clusters']:8d}  "
+            f"{h['rmse_a_m']:6.2f} [{a[0]:5.2f}, {a[1]:5.2f}]  "
+            f"{h['rmse_b_m']:6.2f} [{b[0]:5.2f}, {b[1]:5.2f}]  " + gain
+        )
+    return "\n".join(lines)
