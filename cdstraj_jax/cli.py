@@ -266,8 +266,16 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="RMSE of A against B at 1-5 s with vehicle-clustered bootstrap intervals",
     )
-    cp.add_argument("a", help="a training run's workdir, or a baseline: cv, ca")
-    cp.add_argument("b", help="the reference: a workdir or a baseline (e.g. cv)")
+    cp.add_argument(
+        "a", nargs="+", help="training runs' workdirs (e.g. seeds, averaged) or a baseline: cv, ca"
+    )
+    cp.add_argument(
+        "--against",
+        dest="b",
+        nargs="+",
+        default=["cv"],
+        help="the reference: workdirs or a baseline (default: cv)",
+    )
     cp.add_argument("--data", required=True, help="sample directory")
     cp.add_argument("--split", default="test", choices=("train", "val", "test"))
     cp.add_argument("--checkpoint", default="best", choices=("best", "last"))

@@ -188,8 +188,9 @@ def test_compare_a_run_with_cv_scores_what_evaluate_scores(run, capsys):
     ev = json.loads(capsys.readouterr().out)
     assert main(["evaluate", "--baseline", "cv", *data, "--json"]) == 0
     cv = json.loads(capsys.readouterr().out)
-    assert main(["compare", str(run / "run"), "cv", *data, "--resamples", "200", "--json"]) == 0
+    assert main(["compare", str(run / "run"), *data, "--resamples", "200", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
+    assert r["b"] == ["cv"]  # the default reference
     assert r["windows"] == ev["samples"] and r["resamples"] == 200
     for h, v in r["horizons"].items():
         if v is None:
@@ -203,14 +204,24 @@ def test_compare_a_run_with_cv_scores_what_evaluate_scores(run, capsys):
             assert v["gain"] == pytest.approx(1 - v["rmse_a_m"] / v["rmse_b_m"])
             assert v["gain_ci"][0] <= v["gain_ci"][1] and 0 <= v["p_gain_le_0"] <= 1
     # The text form names both sides and has one row per horizon.
-    assert main(["compare", str(run / "run"), "cv", *data, "--resamples", "50"]) == 0
+    assert main(["compare", str(run / "run"), "--against", "cv", *data, "--resamples", "50"]) == 0
     text = capsys.readouterr().out
     assert "A: " + str(run / "run") in text and "B: cv" in text
     assert sum(line.startswith(("1s", "2s", "3s", "4s", "5s")) for line in text.splitlines()) == 5
+    # A run twice as a group of "seeds" against itself: the same RMSE, and no gain at all.
+    group = [str(run / "run"), str(run / "run")]
+    args = ["compare", *group, "--against", str(run / "run"), *data, "--resamples", "50"]
+    assert main([*args, "--json"]) == 0
+    g = json.loads(capsys.readouterr().out)
+    assert g["a"] == group
+    for h, v in g["horizons"].items():
+        if v is not None:
+            assert v["rmse_a_m"] == pytest.approx(ev["rmse_m"][h], rel=1e-6), h
+            assert v["gain_ci"] == pytest.approx([0.0, 0.0], abs=1e-6), h  # float32 ulps
 
 
 def test_compare_refuses_what_is_neither_a_run_nor_a_baseline(run, tmp_path, capsys):
     bogus = tmp_path / "nope"
-    assert main(["compare", str(bogus), "cv", "--data", str(run / "samples")]) == 2
+    assert main(["compare", str(bogus), "--data", str(run / "samples")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(bogus) in err and "config.json" in err

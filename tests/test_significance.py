@@ -122,12 +122,13 @@ def test_same_key_same_intervals_and_another_key_other_ones():
 def test_the_bootstrap_compiles_once_per_shape():
     boot = make_paired_bootstrap(50)
     assert make_paired_bootstrap(50) is boot
-    s = np.ones((7, F))
+    s, n = np.ones((1, 7, F)), np.ones((7, F))
     for seed in range(3):
-        ra, rb = boot(jax.random.key(seed), s, 2 * s, s)
+        ra, rb = boot(jax.random.key(seed), s, 2 * s, n)
         assert ra.shape == rb.shape == (50, F)
+        np.testing.assert_allclose(rb, np.sqrt(2.0) * ra, rtol=1e-6)
     assert boot._cache_size() == 1
-    boot(jax.random.key(0), np.ones((8, F)), np.ones((8, F)), np.ones((8, F)))
+    boot(jax.random.key(0), np.ones((3, 7, F)), s, n)  # another group size: one more trace
     assert boot._cache_size() == 2
 
 
@@ -180,3 +181,23 @@ def test_resamples_without_a_true_position_and_an_exact_reference_are_left_out()
     assert h["rmse_a_ci_m"] == [1.0, 1.0] and h["rmse_b_m"] == 0.0
     assert h["gain"] is None and h["gain_ci"] is None and h["p_gain_le_0"] is None
     assert r["horizons"]["1s"]["resamples_scored"] == 400
+
+
+def test_a_group_scores_the_mean_of_its_members_rmse():
+    x = random_errors(8)
+    four = errors(4.0 * x.sq, x.mask, x.agent_id)  # RMSE exactly 2× x's
+    ref = errors(2.25 * x.sq, x.mask, x.agent_id)  # 1.5× x's: the mean of 1× and 2×
+    r = compare([x, four], ref, jax.random.key(0), sample_hz=HZ, num_resamples=300)
+    single = compare(x, ref, jax.random.key(0), sample_hz=HZ, num_resamples=300)
+    for name, h in r["horizons"].items():
+        np.testing.assert_allclose(h["rmse_a_m"], h["rmse_b_m"], rtol=1e-12, err_msg=name)
+        # The bootstrap runs in float32 (JAX's default): a few ulp of a ratio near 1.
+        np.testing.assert_allclose(h["gain_ci"], [0.0, 0.0], atol=1e-6, err_msg=name)
+        # The group's interval is 1.5× the single member's: both scale with the same draws.
+        s = single["horizons"][name]
+        np.testing.assert_allclose(h["rmse_a_ci_m"], np.multiply(s["rmse_a_ci_m"], 1.5), rtol=1e-6)
+    with pytest.raises(InputError, match="at least one"):
+        compare([], ref, jax.random.key(0), sample_hz=HZ)
+    other = errors(x.sq, x.mask, x.agent_id + 1)
+    with pytest.raises(InputError, match="same windows"):
+        compare([x, other], ref, jax.random.key(0), sample_hz=HZ)

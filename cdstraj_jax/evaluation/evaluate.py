@@ -366,8 +366,8 @@ def predictor_errors(
 
 
 def compare_predictors(
-    a: str,
-    b: str,
+    a: str | list[str],
+    b: str | list[str],
     data_dir: str | os.PathLike,
     split: str = "test",
     *,
@@ -380,17 +380,19 @@ def compare_predictors(
     bootstrap intervals (:func:`cdstraj_jax.evaluation.significance.compare`).
 
     Args:
-        a, b: each a baseline's name (``cv``, ``ca``) or a training run's workdir.
+        a, b: each a baseline's name (``cv``, ``ca``) or a training run's workdir, or a list
+            of them (e.g. a model's seeds), whose RMSEs are averaged.
         resamples, bootstrap_seed, level: the bootstrap's resamples, seed and coverage.
         **predict_kwargs: ``which``, ``seed``, ``point``, ``num_samples``, ``method`` and
             ``num_inference_steps`` of :func:`predictor_errors`, for the runs.
     """
     from cdstraj_jax.evaluation.significance import compare
 
+    a, b = ([str(x)] if isinstance(x, str | os.PathLike) else [str(y) for y in x] for x in (a, b))
     ds = SampleDataset(data_dir)
-    # Two runs share the sampling seed on purpose (common random numbers, as two
+    # Runs share the sampling seed on purpose (common random numbers, as separate
     # ``cdstraj evaluate --seed`` calls would): the comparison is of the models, not the draws.
-    errors = [predictor_errors(x, ds, split, **predict_kwargs) for x in (a, b)]
+    errors = [[predictor_errors(x, ds, split, **predict_kwargs) for x in side] for side in (a, b)]
     result = compare(
         *errors,
         jax.random.key(bootstrap_seed),
@@ -398,4 +400,4 @@ def compare_predictors(
         num_resamples=resamples,
         level=level,
     )
-    return {"a": str(a), "b": str(b), "split": split, **result}
+    return {"a": a, "b": b, "split": split, **result}

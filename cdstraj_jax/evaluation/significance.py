@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -91,19 +91,23 @@ def cluster_sums(errors: PointErrors) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def make_paired_bootstrap(num_resamples: int) -> Callable:
     """Returns ``bootstrap(key, s_a, s_b, n) -> (rmse_a, rmse_b)``, each ``[R, F]``.
 
-    Written for one resample (draw ``C`` clusters with replacement, weight the sums), then
-    ``vmap``-ed over ``R = num_resamples`` keys and jitted once per shape. Cached per ``R``, so
-    repeated comparisons reuse one compiled function.
+    ``s_a`` ``[A, C, F]`` and ``s_b`` ``[B, C, F]`` hold the per-cluster error sums of each
+    side's runs (e.g. seeds), ``n`` ``[C, F]`` the counts; a side's RMSE is the mean of its
+    runs' RMSEs, as a table's mean over seeds is. Written for one resample (draw ``C``
+    clusters with replacement, weight the sums), then ``vmap``-ed over ``R = num_resamples``
+    keys and jitted once per shape. Cached per ``R``, so repeated comparisons reuse one
+    compiled function.
 
     Args:
         num_resamples: bootstrap resamples R.
     """
 
     def one(key, s_a, s_b, n):
-        c = s_a.shape[0]
-        w = jnp.bincount(jax.random.randint(key, (c,), 0, c), length=c).astype(s_a.dtype)
+        c = n.shape[0]
+        w = jnp.bincount(jax.random.randint(key, (c,), 0, c), length=c).astype(n.dtype)
         den = w @ n
-        return jnp.sqrt((w @ s_a) / den), jnp.sqrt((w @ s_b) / den)
+        rmse = lambda s: jnp.sqrt(jnp.einsum("c,scf->sf", w, s) / den).mean(0)  # noqa: E731
+        return rmse(s_a), rmse(s_b)
 
     @jax.jit
     def bootstrap(key, s_a, s_b, n):
@@ -113,9 +117,13 @@ def make_paired_bootstrap(num_resamples: int) -> Callable:
     return bootstrap
 
 
+def _group(errors) -> list[PointErrors]:
+    return [errors] if isinstance(errors, PointErrors) else list(errors)
+
+
 def compare(
-    errors_a: PointErrors,
-    errors_b: PointErrors,
+    errors_a: PointErrors | Sequence[PointErrors],
+    errors_b: PointErrors | Sequence[PointErrors],
     key: jax.Array,
     *,
     sample_hz: float,
@@ -124,8 +132,12 @@ def compare(
 ) -> dict:
     """RMSE of A and B at 1–5 s with vehicle-clustered bootstrap intervals, and A's gain.
 
+    Each side is one predictor or several (e.g. a model's seeds); a side's RMSE is then the
+    mean of its predictors' RMSEs, in the point estimate and in every resample, so the
+    interval is that of a table's mean over seeds against the same vehicles.
+
     Args:
-        errors_a, errors_b: the two predictors on the same windows, in the same order.
+        errors_a, errors_b: each predictor on the same windows, in the same order.
         key: the bootstrap's key.
         sample_hz: the windows' sample rate (horizon ``k s`` is future index ``k·hz − 1``).
         num_resamples: bootstrap resamples.
@@ -140,23 +152,29 @@ def compare(
         gain's entries are ``None`` where B is exact (RMSE 0).
 
     Raises:
-        InputError: the two do not hold the same windows.
+        InputError: the predictors do not hold the same windows, or a side is empty.
     """
-    same = (
-        errors_a.sq.shape == errors_b.sq.shape
-        and np.array_equal(errors_a.mask, errors_b.mask)
-        and np.array_equal(errors_a.scene, errors_b.scene)
-        and np.array_equal(errors_a.agent_id, errors_b.agent_id)
-        and np.array_equal(errors_a.t0, errors_b.t0)
-    )
-    if not same:
-        raise InputError(None, "the two predictors were not scored on the same windows")
+    group_a, group_b = _group(errors_a), _group(errors_b)
+    if not group_a or not group_b:
+        raise InputError(None, "each side of a comparison needs at least one predictor")
+    ref = group_a[0]
+    for e in group_a[1:] + group_b:
+        same = (
+            e.sq.shape == ref.sq.shape
+            and np.array_equal(e.mask, ref.mask)
+            and np.array_equal(e.scene, ref.scene)
+            and np.array_equal(e.agent_id, ref.agent_id)
+            and np.array_equal(e.t0, ref.t0)
+        )
+        if not same:
+            raise InputError(None, "the predictors were not scored on the same windows")
     if not 0.0 < level < 1.0:
         raise InputError(None, f"level: {level} is not in (0, 1)")
     if num_resamples < 1:
         raise InputError(None, f"resamples: {num_resamples} is not a positive count")
-    cluster, s_a, n = cluster_sums(errors_a)
-    _, s_b, _ = cluster_sums(errors_b)
+    cluster, _, n = cluster_sums(ref)
+    s_a = np.stack([cluster_sums(e)[1] for e in group_a])
+    s_b = np.stack([cluster_sums(e)[1] for e in group_b])
     boot = make_paired_bootstrap(num_resamples)
     ra, rb = (np.asarray(r, np.float64) for r in boot(key, s_a, s_b, n))
     lo, hi = (1.0 - level) / 2.0, 1.0 - (1.0 - level) / 2.0
@@ -165,12 +183,12 @@ def compare(
         return [float(np.quantile(v, lo)), float(np.quantile(v, hi))] if len(v) else None
 
     out = {}
-    for name, k in horizon_steps(sample_hz, errors_a.sq.shape[1]).items():
+    for name, k in horizon_steps(sample_hz, ref.sq.shape[1]).items():
         if n[:, k].sum() == 0:
             out[name] = None
             continue
-        a = float(np.sqrt(s_a[:, k].sum() / n[:, k].sum()))
-        b = float(np.sqrt(s_b[:, k].sum() / n[:, k].sum()))
+        a = float(np.sqrt(s_a[:, :, k].sum(1) / n[:, k].sum()).mean())
+        b = float(np.sqrt(s_b[:, :, k].sum(1) / n[:, k].sum()).mean())
         # A resample that drew no vehicle with a true position here scores nothing (NaN), and
         # the gain is undefined where B is exact; both are left out of the intervals.
         drew = np.isfinite(ra[:, k])
@@ -200,9 +218,10 @@ def compare(
 def format_comparison(result: dict) -> str:
     """The text ``cdstraj compare`` prints: one row per horizon."""
     pct = int(round(100 * result["level"]))
+    side = lambda x: x[0] if len(x) == 1 else f"mean of {len(x)}: {', '.join(x)}"  # noqa: E731
     lines = [
-        f"A: {result['a']}",
-        f"B: {result['b']}",
+        f"A: {side(result['a'])}",
+        f"B: {side(result['b'])}",
         f"{result['split']} split: {result['windows']} windows of {result['clusters']} vehicles; "
         f"{result['resamples']} resamples of vehicles, {pct} % intervals",
         f"{'':4} {'windows':>8} {'vehicles':>8}  {'RMSE A (m)':>20}  {'RMSE B (m)':>20}  "
