@@ -125,6 +125,29 @@ def run_config(base, overrides: dict):
     return override(cfg, sets)
 
 
+def pretrain_config(base, args):
+    """The SUMO pre-training's config, shared by every ``--sumo-seeds`` fine-tuning: ``base``
+    with ``--pretrain-epochs``, no early stopping, and the first fine-tuning seed as its seed.
+
+    It must not depend on which fine-tuning asks for it: derived from each fine-tuning's own
+    config (as before), it took that run's seed, so the second seed found the first one's
+    cached pre-training "of another config" and stopped.
+    """
+    from cdstraj_jax.config import override
+
+    mse_e, nll_e = args.pretrain_epochs
+    cfg = override(
+        base,
+        [
+            f"train.seed={args.sumo_seeds[0]}",
+            "train.early_stopping_patience=null",
+            f"train.mse_epochs={mse_e}",
+            f"train.nll_epochs={nll_e}",
+        ],
+    )
+    return dataclasses.replace(cfg, name=f"{base.name}-sumo-pretrain")
+
+
 def prepare_data(name: str, out: Path, cfg) -> Path:
     """Converts and windows one data set (cached); returns the sample directory."""
     from cdstraj_jax.data.pipeline import convert, make_windows
@@ -268,16 +291,7 @@ def run_dataset(name: str, args, meta) -> None:
             continue
         if pre:
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
-            mse_e, nll_e = args.pretrain_epochs
-            pre_cfg = override(
-                cfg,
-                [
-                    "train.early_stopping_patience=null",
-                    f"train.mse_epochs={mse_e}",
-                    f"train.nll_epochs={nll_e}",
-                ],
-            )
-            pre_cfg = dataclasses.replace(pre_cfg, name=f"{base.name}-sumo-pretrain")
+            pre_cfg = pretrain_config(base, args)
             if not is_cached(out / f"{pre}.json", to_dict(pre_cfg)):
                 pre_ds = SampleDataset(pre_samples)
                 train_and_score(
@@ -522,8 +536,7 @@ def write_doc(path: Path, text: str) -> None:
         Path(tmp).write_text(doc)
 
 
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/reproduce")
     p.add_argument("--dataset", nargs="+", default=list(DATASETS), choices=list(DATASETS))
@@ -564,6 +577,12 @@ def main(argv=None):
         help="write the tables to their own generated block of --write (e.g. a recipe study "
         "with --set overrides in its own --out), leaving the main tables alone",
     )
+    return p
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    p = build_parser()
     args = p.parse_args(argv)
     try:
         markers(args.block)  # a bad name fails (exit status 2) before any training

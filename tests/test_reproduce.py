@@ -377,3 +377,26 @@ def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert str(path) in err and "'model.cv_lookback_frames': 3 there, 1 now" in err
     assert "\n" not in err
+
+
+def test_every_sumo_seed_shares_one_pretraining_config():
+    """The second fine-tuning seed used to derive a pre-training of its own seed and stop on
+    the first one's cached record ("cached run was trained with another config")."""
+    from cdstraj_jax.config import load_config, to_dict
+
+    args = reproduce_ngsim.build_parser().parse_args(
+        ["--studies", "sumo", "--sumo-seeds", "1", "2"]
+    )
+    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
+    pre = to_dict(reproduce_ngsim.pretrain_config(base, args))
+    assert pre["train"]["seed"] == 1 and pre["train"]["early_stopping_patience"] is None
+    assert (pre["train"]["mse_epochs"], pre["train"]["nll_epochs"]) == tuple(args.pretrain_epochs)
+    runs = dict(reproduce_ngsim.experiments(args))
+    fine = [reproduce_ngsim.run_config(base, runs[f"sumo-s{s}"]) for s in (1, 2)]
+    assert [c.train.seed for c in fine] == [1, 2]
+    # Asked for by --only sumo-s2, it is still the same pre-training (the first seed's).
+    only = reproduce_ngsim.build_parser().parse_args(
+        ["--studies", "sumo", "--sumo-seeds", "1", "2", "--only", "sumo-s2"]
+    )
+    assert [n for n, _ in reproduce_ngsim.experiments(only)] == ["sumo-s2"]
+    assert to_dict(reproduce_ngsim.pretrain_config(base, only)) == pre
