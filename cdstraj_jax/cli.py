@@ -81,22 +81,38 @@ def cmd_train(args):
         print(f"interrupted at step {summary['step']}; continue with --resume", file=sys.stderr)
 
 
+def _prediction_kwargs(args) -> dict:
+    """How ``evaluate`` and ``compare`` predict with a run (see :func:`_add_prediction_args`)."""
+    return {
+        "which": args.checkpoint,
+        "seed": args.seed,
+        "point": args.point,
+        "num_samples": args.samples,
+        "method": args.method,
+        "num_inference_steps": args.inference_steps,
+    }
+
+
+def _add_prediction_args(q) -> None:
+    q.add_argument("--samples", type=int, help="K diffusion units per neighbour")
+    q.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
+    q.add_argument("--inference-steps", type=int, help="reverse steps")
+    q.add_argument(
+        "--point",
+        default="mode",
+        # evaluate.POINTS' keys; spelled out so that parsing imports no jax (a test checks it)
+        choices=("mode", "mean"),
+        help="RMSE of the most probable mode (the paper's protocol) or of the mixture mean",
+    )
+
+
 def cmd_evaluate(args):
     import json
 
     from cdstraj_jax.evaluation.evaluate import evaluate_run
 
     result = evaluate_run(
-        args.workdir,
-        args.data,
-        args.split,
-        which=args.checkpoint,
-        baseline=args.baseline,
-        num_samples=args.samples,
-        method=args.method,
-        num_inference_steps=args.inference_steps,
-        seed=args.seed,
-        point=args.point,
+        args.workdir, args.data, args.split, baseline=args.baseline, **_prediction_kwargs(args)
     )
     if args.json:
         print(json.dumps(result))
@@ -120,12 +136,7 @@ def cmd_compare(args):
         resamples=args.resamples,
         bootstrap_seed=args.bootstrap_seed,
         level=args.level,
-        which=args.checkpoint,
-        seed=args.seed,
-        point=args.point,
-        num_samples=args.samples,
-        method=args.method,
-        num_inference_steps=args.inference_steps,
+        **_prediction_kwargs(args),
     )
     print(json.dumps(result) if args.json else format_comparison(result))
 
@@ -239,8 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
-    def add_run_args(q, *, data_required=True):
-        q.add_argument("--workdir", help="a training run's workdir")
+    def add_run_args(q, *, data_required=True, workdir=True):
+        if workdir:
+            q.add_argument("--workdir", help="a training run's workdir")
         q.add_argument("--data", required=data_required, help="sample directory")
         q.add_argument("--split", default="test", choices=("train", "val", "test"))
         q.add_argument("--checkpoint", default="best", choices=("best", "last"))
@@ -249,16 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="RMSE at 1-5 s, NLL, ADE/FDE, minADE/FDE on a split")
     add_run_args(e)
     e.add_argument("--baseline", choices=("cv", "ca"), help="evaluate a physics baseline")
-    e.add_argument("--samples", type=int, help="K diffusion units per neighbour")
-    e.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
-    e.add_argument("--inference-steps", type=int, help="reverse steps")
-    e.add_argument(
-        "--point",
-        default="mode",
-        # evaluate.POINTS' keys; spelled out so that parsing imports no jax (a test checks it)
-        choices=("mode", "mean"),
-        help="RMSE of the most probable mode (the paper's protocol) or of the mixture mean",
-    )
+    _add_prediction_args(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
 
@@ -267,23 +270,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="RMSE of A against B at 1-5 s with vehicle-clustered bootstrap intervals",
     )
     cp.add_argument(
-        "a", nargs="+", help="training runs' workdirs (e.g. seeds, averaged) or a baseline: cv, ca"
+        "a",
+        nargs="+",
+        metavar="RUN",
+        help="training runs' workdirs (e.g. seeds, averaged) or a baseline: cv, ca",
     )
     cp.add_argument(
         "--against",
         dest="b",
+        metavar="REF",
         nargs="+",
         default=["cv"],
         help="the reference: workdirs or a baseline (default: cv)",
     )
-    cp.add_argument("--data", required=True, help="sample directory")
-    cp.add_argument("--split", default="test", choices=("train", "val", "test"))
-    cp.add_argument("--checkpoint", default="best", choices=("best", "last"))
-    cp.add_argument("--seed", type=int, default=0, help="seed of the diffusion sampling")
-    cp.add_argument("--samples", type=int, help="K diffusion units per neighbour")
-    cp.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
-    cp.add_argument("--inference-steps", type=int, help="reverse steps")
-    cp.add_argument("--point", default="mode", choices=("mode", "mean"), help="as in evaluate")
+    add_run_args(cp, workdir=False)  # the runs are its positional arguments
+    _add_prediction_args(cp)
     cp.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     cp.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the resampling")
     cp.add_argument("--level", type=float, default=0.95, help="coverage of the intervals")

@@ -65,7 +65,11 @@ def get_config() -> Config:
             batch_size=64,
             learning_rate=1e-3,
             mse_epochs=3,
-            nll_epochs=5,
+            # 9, not 5: fine-tuned from SUMO at seeds 1 and 2, both 5-epoch runs had their best
+            # validation at their last epoch; with 9 the two-seed mean is 2-3 % better on
+            # validation at 2-3 s (cdstraj compare, docs/results.md). Patience 3 still stops
+            # a run that has stopped improving.
+            nll_epochs=9,
             warmup_steps=200,
             mirror_prob=0.5,
             checkpoint_every_steps=500,

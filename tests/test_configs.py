@@ -27,3 +27,4 @@ def test_urban_config_trains_the_ngsim_model_on_its_own_scenes():
     assert urban.data.split_scenes != ngsim.data.split_scenes
     # chosen on the NGSIM training and validation windows (docs/results.md)
     assert ngsim.model.cv_lookback_frames == 1
+    assert (ngsim.train.mse_epochs, ngsim.train.nll_epochs) == (3, 9)

@@ -1,8 +1,8 @@
 """Paired, vehicle-clustered bootstrap of the RMSE at each horizon: how sure a table cell is.
 
 The windows of one vehicle overlap (a ``t0`` every 0.1 s on validation and test), so they are
-not independent draws: on the US-101 test scenes, the 36 windows with a true position at 5 s
-come from far fewer vehicles. Resampling windows would understate the spread. The bootstrap
+not independent draws: the 4,584 US-101 test windows come from 133 vehicles (and the 36 with
+a true position at 5 s from 36). Resampling windows would understate the spread. The bootstrap
 here resamples whole vehicles (``(scene, agent_id)`` clusters) with replacement, and scores
 two predictors on the same resample, so the spread of their difference is the paired one.
 
