@@ -120,16 +120,20 @@ def test_same_key_same_intervals_and_another_key_other_ones():
 
 
 def test_the_bootstrap_compiles_once_per_shape():
-    boot = make_paired_bootstrap(50)
-    assert make_paired_bootstrap(50) is boot
+    boot = make_paired_bootstrap(37)
+    assert make_paired_bootstrap(37) is boot  # cached per R, so other tests may have traced it
+    before = boot._cache_size()
     s, n = np.ones((1, 7, F)), np.ones((7, F))
     for seed in range(3):
         ra, rb = boot(jax.random.key(seed), s, 2 * s, n)
-        assert ra.shape == rb.shape == (50, F)
+        assert ra.shape == rb.shape == (37, F)
         np.testing.assert_allclose(rb, np.sqrt(2.0) * ra, rtol=1e-6)
-    assert boot._cache_size() == 1
+    assert boot._cache_size() <= before + 1
+    after = boot._cache_size()
     boot(jax.random.key(0), np.ones((3, 7, F)), s, n)  # another group size: one more trace
-    assert boot._cache_size() == 2
+    assert boot._cache_size() == after + 1
+    boot(jax.random.key(5), np.ones((3, 7, F)), s, n)
+    assert boot._cache_size() == after + 1
 
 
 def test_horizon_without_true_positions_is_none():
