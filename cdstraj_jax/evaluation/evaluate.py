@@ -68,7 +68,7 @@ def predicted_batches(
     """Yields ``(batch, outputs)`` over ``split`` in file order (padded batches).
 
     Batch ``i`` is predicted with ``fold_in(key, i)``, so the same key gives the same
-    predictions in :func:`evaluate_points` and :func:`run_errors`.
+    predictions in :func:`evaluate_points` and :func:`predictor_errors`.
     """
     bs = batch_size or cfg.train.eval_batch_size
     for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
@@ -241,8 +241,13 @@ def flatten(result: dict) -> dict:
     return out
 
 
-def load_run(workdir: str | os.PathLike, *, which: str = "best"):
-    """``(cfg, params, step)`` of a training run's best (or last) checkpoint."""
+def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDataset | None = None):
+    """``(cfg, params, step)`` of a training run's best (or last) checkpoint.
+
+    Args:
+        data: the samples the run will be scored on; they are checked against the run's
+            data config before any checkpoint is read.
+    """
     from cdstraj_jax.training.checkpoint import Checkpointer
 
     workdir = Path(workdir)
@@ -250,6 +255,8 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best"):
     if not cfg_path.exists():
         raise InputError(workdir, "not a training workdir (no config.json)")
     cfg = from_dict(json.loads(cfg_path.read_text()))
+    if data is not None:
+        data.check_compatible(cfg.data)
     ck = Checkpointer(workdir)
     try:
         if which == "best" and ck.best.best_step() is None:
@@ -291,8 +298,7 @@ def evaluate_run(
         ds.check_compatible(cfg.data)
         result = evaluate_baseline(baseline, ds, cfg, split)
         return {**result, "model": baseline, "split": split}
-    cfg, params, step = load_run(workdir, which=which)
-    ds.check_compatible(cfg.data)
+    cfg, params, step = load_run(workdir, which=which, data=ds)
     results = evaluate_points(
         params,
         ds,
@@ -350,8 +356,7 @@ def predictor_errors(
             predictor,
             f"neither a baseline ({', '.join(BASELINES)}) nor a training workdir (no config.json)",
         )
-    cfg, params, _ = load_run(predictor, which=which)
-    ds.check_compatible(cfg.data)
+    cfg, params, _ = load_run(predictor, which=which, data=ds)
     batches = predicted_batches(
         params,
         ds,

@@ -75,16 +75,23 @@ def collect_errors(batches: Iterable[tuple[dict, np.ndarray]]) -> PointErrors:
     return PointErrors(*(np.concatenate(col) for col in zip(*parts, strict=True)))
 
 
+def clusters(errors: PointErrors) -> np.ndarray:
+    """``[windows]`` each window's vehicle, ``0 … C−1`` in sorted ``scene/agent_id`` order."""
+    keys = np.char.add(np.char.add(errors.scene.astype(str), "/"), errors.agent_id.astype(str))
+    return np.unique(keys, return_inverse=True)[1].reshape(-1)
+
+
+def per_cluster(values: np.ndarray, cluster: np.ndarray) -> np.ndarray:
+    """``[C, F]`` sums of ``values [windows, F]`` over each cluster's windows."""
+    out = np.zeros((int(cluster.max()) + 1, values.shape[1]))
+    np.add.at(out, cluster, values)
+    return out
+
+
 def cluster_sums(errors: PointErrors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cluster [windows], S [C, F], n [C, F])``: each window's cluster, per-cluster sums."""
-    keys = np.char.add(np.char.add(errors.scene.astype(str), "/"), errors.agent_id.astype(str))
-    _, cluster = np.unique(keys, return_inverse=True)
-    c = int(cluster.max()) + 1
-    s = np.zeros((c, errors.sq.shape[1]))
-    n = np.zeros_like(s)
-    np.add.at(s, cluster, errors.sq)
-    np.add.at(n, cluster, errors.mask.astype(np.float64))
-    return cluster, s, n
+    cluster = clusters(errors)
+    return cluster, per_cluster(errors.sq, cluster), per_cluster(errors.mask, cluster)
 
 
 @functools.cache
@@ -172,9 +179,10 @@ def compare(
         raise InputError(None, f"level: {level} is not in (0, 1)")
     if num_resamples < 1:
         raise InputError(None, f"resamples: {num_resamples} is not a positive count")
+    # Every predictor holds the same windows (checked above), so one clustering serves all.
     cluster, _, n = cluster_sums(ref)
-    s_a = np.stack([cluster_sums(e)[1] for e in group_a])
-    s_b = np.stack([cluster_sums(e)[1] for e in group_b])
+    s_a = np.stack([per_cluster(e.sq, cluster) for e in group_a])
+    s_b = np.stack([per_cluster(e.sq, cluster) for e in group_b])
     boot = make_paired_bootstrap(num_resamples)
     ra, rb = (np.asarray(r, np.float64) for r in boot(key, s_a, s_b, n))
     lo, hi = (1.0 - level) / 2.0, 1.0 - (1.0 - level) / 2.0
