@@ -23,7 +23,11 @@ config, then trains and evaluates, on the test split:
   (``train.init_from``), once per ``--sumo-seeds`` (default 0);
 * the constant-velocity and constant-acceleration baselines.
 
-Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
+Every run's best checkpoint also leaves its per-window test errors
+(``<out>/<dataset>/<name>.errors.npz``, :func:`cdstraj_jax.evaluation.significance.save_errors`;
+cached runs without one get it on the next invocation), so the tables carry vehicle-clustered
+bootstrap intervals: each group's gain over CV, and the full model's gain over each ablation at
+5 s. Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
 selection for free, and the best one once more at its mixture mean (``--point mean``) beside
 the paper's most probable mode. Each finished run leaves ``<out>/<dataset>/<name>.json``; a
 rerun skips finished runs and resumes interrupted ones from their checkpoints, so the job can
@@ -72,6 +76,8 @@ GROUPS = (
 )
 """Runs reported as mean ± std over their seeds: (name prefix, row label)."""
 BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
+BOOTSTRAP = {"num_resamples": 2000, "level": 0.95, "seed": 0}
+"""The tables' intervals: as ``cdstraj compare``'s defaults."""
 
 
 def shared_data() -> Path:
@@ -228,6 +234,7 @@ def train_and_score(
         scores["last"] = {**best["mode"], "checkpoint": {"which": "last", "step": last_step}}
     else:
         scores["last"] = evaluate_run(workdir, test_samples, "test", which="last")
+    save_run_errors(workdir, test_samples, errors_path(result_path), scores["best"])
     record = {
         "name": name,
         **meta,
@@ -239,6 +246,37 @@ def train_and_score(
     }
     result_path.write_text(json.dumps(record, indent=1, default=str))
     print(f"[{name}] {train_s:.0f} s, test RMSE {fmt_row(scores['best'])}", flush=True)
+
+
+def errors_path(result_path: Path) -> Path:
+    """Where a run's (or baseline's) per-window test errors sit beside its record."""
+    return result_path.with_name(f"{result_path.stem}.errors.npz")
+
+
+def save_run_errors(predictor, samples: Path, path: Path, best: dict | None = None) -> None:
+    """Writes the per-window test errors of ``predictor`` (a workdir's best checkpoint at its
+    most probable mode, or a baseline's name) to ``path``.
+
+    They come from a second prediction pass with the key :func:`evaluate_run` used, so they
+    must give the record's RMSE (``best``); a mismatch stops the job rather than put intervals
+    around other numbers than the table's.
+    """
+    from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.evaluation.evaluate import predictor_errors
+    from cdstraj_jax.evaluation.significance import rmse_by_horizon, save_errors
+
+    ds = SampleDataset(samples)
+    errors = predictor_errors(str(predictor), ds, "test", which="best")
+    hz = ds.data_config.sample_hz
+    if best is not None:
+        got = rmse_by_horizon(errors, hz)
+        for h in HORIZONS:
+            want = best["rmse_m"][h]
+            if (want is None) != (got[h] is None) or (
+                want is not None and not np.isclose(got[h], want, rtol=1e-3)
+            ):
+                sys.exit(f"{path}: per-window errors give RMSE {got[h]} at {h}, the record {want}")
+    save_errors(path, errors, hz)
 
 
 def fmt_row(result: dict) -> str:
@@ -280,6 +318,10 @@ def run_dataset(name: str, args, meta) -> None:
         if not path.exists():
             r = evaluate_baseline(b, SampleDataset(samples), base, "test")
             path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
+        if not errors_path(path).exists():
+            save_run_errors(
+                b, samples, errors_path(path), json.loads(path.read_text())["test"]["best"]
+            )
     for run_name, overrides in experiments(args):
         result_path = out / f"{run_name}.json"
         cfg = run_config(base, overrides)
@@ -288,6 +330,11 @@ def run_dataset(name: str, args, meta) -> None:
         # What the run trains: fine-tuning starts from the pre-training's best checkpoint.
         run_cfg = override(cfg, [f"train.init_from={pre_dir}"]) if pre else cfg
         if is_cached(result_path, to_dict(run_cfg)):
+            workdir = out / "runs" / run_name
+            # runs scored before the records had per-window errors get them now
+            if not errors_path(result_path).exists() and (workdir / "checkpoints").exists():
+                rec = json.loads(result_path.read_text())
+                save_run_errors(workdir, samples, errors_path(result_path), rec["test"]["best"])
             continue
         if pre:
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
@@ -322,6 +369,43 @@ def load_results(out: Path) -> dict[str, dict]:
     return {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
 
 
+def load_all_errors(out: Path) -> dict[str, tuple]:
+    """``{name: (PointErrors, sample_hz)}`` of every ``<name>.errors.npz`` under ``out``."""
+    from cdstraj_jax.evaluation.significance import load_errors
+
+    return {
+        p.name.removesuffix(".errors.npz"): load_errors(p) for p in sorted(out.glob("*.errors.npz"))
+    }
+
+
+def bootstrap_gain(errors: dict, a: list[str], b: str) -> dict | None:
+    """The paired, vehicle-clustered bootstrap of the mean of runs ``a`` against ``b``
+    (:func:`cdstraj_jax.evaluation.significance.compare`), or ``None`` when one of them has
+    no per-window errors (e.g. it was scored by an older version of this script)."""
+    from cdstraj_jax.evaluation.significance import compare
+
+    if b not in errors or not a or any(n not in errors for n in a):
+        return None
+    import jax
+
+    return compare(
+        [errors[n][0] for n in a],
+        errors[b][0],
+        jax.random.key(BOOTSTRAP["seed"]),
+        sample_hz=errors[b][1],
+        num_resamples=BOOTSTRAP["num_resamples"],
+        level=BOOTSTRAP["level"],
+    )
+
+
+def fmt_gain(h: dict | None) -> str:
+    """``+24.3 % [+14.8, +33.3]`` from one horizon of :func:`bootstrap_gain`."""
+    if h is None or h["gain"] is None or h["gain_ci"] is None:
+        return "–"
+    lo, hi = h["gain_ci"]
+    return f"{100 * h['gain']:+.1f} % [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
 def rmse(rec: dict, which: str = "best") -> np.ndarray:
     r = rec["test"][which]["rmse_m"]
     return np.array([np.nan if r[h] is None else r[h] for h in HORIZONS])
@@ -337,8 +421,14 @@ def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, lis
     return vals.mean(0), vals.std(0), sorted(r["config"]["train"]["seed"] for r in recs)
 
 
-def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
-    """The Markdown of one data set's tables; its heading at ``level`` (``###``)."""
+def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = None) -> list[str]:
+    """The Markdown of one data set's tables; its heading at ``level`` (``###``).
+
+    Args:
+        errors: ``{run name: (PointErrors, sample_hz)}`` (:func:`load_all_errors`); the gains
+            over CV and the ablations' comparison get bootstrap intervals where they exist.
+    """
+    errors = errors or {}
     hashes = "#" * level
     if not res:
         return [f"{hashes} {name}: not run yet", ""]
@@ -388,7 +478,8 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
         lines.append(f"| *{label}* | {cells(np.array(v))} | – | – |")
     gains = []
     for prefix, label in GROUPS:
-        group = [r for n, r in res.items() if n.startswith(prefix) and n[len(prefix) :].isdigit()]
+        names = [n for n in res if n.startswith(prefix) and n[len(prefix) :].isdigit()]
+        group = [res[n] for n in names]
         if not group:
             continue
         points = [("best", label, "")]
@@ -410,16 +501,28 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
                 f"| {row_label} | {row} | {nll} | "
                 f"{len(seeds)} (seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}) |"
             )
-            if cv:
-                gain = 100 * (1 - m / rmse(cv))
+            if not cv:
+                continue
+            boot = bootstrap_gain(errors, names, "cv") if which == "best" else None
+            if boot is not None:
+                pct = int(round(100 * boot["level"]))
                 gains.append(
-                    f"Gain over constant velocity ({label.strip('*')}, mean over seeds{tag}): "
-                    + ", ".join(
-                        f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
-                        for h, g in zip(HORIZONS, gain, strict=True)
-                    )
+                    f"Gain over constant velocity ({label.strip('*')}, mean over seeds, "
+                    f"{pct} % interval from {boot['resamples']} resamples of the "
+                    f"{boot['clusters']} test vehicles): "
+                    + ", ".join(f"{h[:-1]} s {fmt_gain(boot['horizons'][h])}" for h in HORIZONS)
                     + "."
                 )
+                continue
+            gain = 100 * (1 - m / rmse(cv))
+            gains.append(
+                f"Gain over constant velocity ({label.strip('*')}, mean over seeds{tag}): "
+                + ", ".join(
+                    f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
+                    for h, g in zip(HORIZONS, gain, strict=True)
+                )
+                + "."
+            )
     for g in gains:
         lines += ["", g]
     lines.append("")
@@ -434,14 +537,29 @@ def render_dataset(name: str, res: dict, level: int = 3) -> list[str]:
             "|---|" + "---|" * (len(COMPONENTS) + 7),
         ]
         rows = ab + (["F-s0"] if "F-s0" in res else [])
+        paired = {n: bootstrap_gain(errors, ["F-s0"], n) for n in ab}
+        with_ci = any(v is not None for v in paired.values())
+        if with_ci:
+            lines[-2] += " full model's gain at 5 s |"
+            lines[-1] += "---|"
         for n in rows:
             r = res[n]
             mc = r["config"]["model"]
             marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
             nll = r["test"]["best"]["nll"]
-            lines.append(
-                f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |"
-            )
+            row = f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |"
+            if with_ci:
+                boot = paired.get(n)
+                row += f" {fmt_gain(boot['horizons']['5s']) if boot else '–'} |"
+            lines.append(row)
+        if with_ci:
+            lines += [
+                "",
+                "The last column is F-s0's gain over the ablation at 5 s, paired on the same "
+                f"test vehicles, {int(round(100 * BOOTSTRAP['level']))} % interval from "
+                f"{BOOTSTRAP['num_resamples']} resamples of vehicles (positive: the full model "
+                "is better; one seed each, so the seeds' spread is not in it).",
+            ]
         lines.append("")
     extra = [n for n in ("nomirror-s0", "sumo-pretrain", "sumo-s0") if n in res]
     if extra or any(n.startswith("F-s") for n in res):
@@ -508,7 +626,9 @@ def render(out: Path, argv: list[str], block: str | None = None) -> str:
         res = load_results(out / name)
         if res or not block:
             # a named block sits under its own section heading in the document
-            lines += render_dataset(name, res, level=4 if block else 3)
+            lines += render_dataset(
+                name, res, level=4 if block else 3, errors=load_all_errors(out / name)
+            )
     lines.append(end)
     return "\n".join(lines)
 
@@ -588,6 +708,16 @@ def main(argv=None):
         markers(args.block)  # a bad name fails (exit status 2) before any training
     except ValueError as e:
         p.error(str(e))
+    from cdstraj_jax.errors import InputError
+
+    try:
+        run(args, argv)
+    except InputError as e:  # e.g. a broken per-window error file: one line, status 2
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def run(args, argv: list[str]) -> None:
     out = Path(args.out)
     if not args.render_only:
         meta = {

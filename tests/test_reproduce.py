@@ -85,6 +85,46 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
     assert "mixture-mean" not in text  # old records have no best_mean score
 
 
+def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors():
+    from cdstraj_jax.evaluation.significance import PointErrors
+
+    rng = np.random.default_rng(0)
+    n, f = 40, 25
+    cv_sq = rng.gamma(2.0, 1.0, (n, f))
+
+    def errs(scale):
+        return PointErrors(
+            sq=cv_sq * scale,
+            mask=np.ones((n, f), bool),
+            scene=np.array(["s"] * n),
+            agent_id=np.arange(n) % 8,
+            t0=np.arange(n) * 0.1,
+        ), 5.0
+
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
+        "A-s0": fake_record(
+            "A-s0",
+            [0.9, 1.9, 2.9, 3.9, 7.5],
+            model={k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS},
+        ),
+    }
+    # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a
+    # 25 % gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A
+    errors = {"cv": errs(1.0), "F-s0": errs(0.5625), "A-s0": errs(0.5625 / 0.81)}
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
+    assert "95 % interval from 2000 resamples of the 8 test vehicles" in gain
+    assert "5 s +25.0 % [+25.0, +25.0]" in gain and "1 s +25.0 % [+25.0, +25.0]" in gain
+    assert "| 0.90 | 1.90 | 2.90 | 3.90 | 7.50 | 2.00 | 60 | +10.0 % [+10.0, +10.0] |" in text
+    assert "F-s0's gain over the ablation at 5 s, paired" in text
+    # without the errors of every member, the gain is the plain one, without an interval
+    del errors["F-s0"]
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    assert "5 s +37.5 %." in text and "interval" not in text
+
+
 def test_render_names_every_machine_the_runs_came_from():
     res = {
         "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
@@ -173,10 +213,30 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
         assert all(np.isfinite(rmse)) and rmse == sorted(rmse)  # errors grow with horizon
     text = doc.read_text()
     assert "### NGSIM US-101" in text and "| A (A-s0) |" in text
-    # A rerun finds every run cached and trains nothing.
+    # Every run and baseline left per-window errors that give its record's RMSE, and the
+    # tables carry their bootstrap intervals.
+    from cdstraj_jax.evaluation.significance import load_errors, rmse_by_horizon
+
+    for n in ("cv", "ca", "F-s0", "A-s0"):
+        errors, hz = load_errors(us / f"{n}.errors.npz")
+        got = rmse_by_horizon(errors, hz)
+        for h in reproduce_ngsim.HORIZONS:
+            np.testing.assert_allclose(got[h], recs[n]["test"]["best"]["rmse_m"][h], rtol=1e-5)
+    gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
+    assert "95 % interval from 2000 resamples" in gain and "5 s " in gain and "[" in gain
+    assert "full model's gain at 5 s |" in text
+    # A rerun finds every run cached and trains nothing; a run scored before the records had
+    # errors (here: its file removed) gets them without being retrained.
+    (us / "A-s0.errors.npz").unlink()
     before = {p: p.stat().st_mtime for p in us.glob("*.json")}
     reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
     assert {p: p.stat().st_mtime for p in us.glob("*.json")} == before
+    assert (us / "A-s0.errors.npz").exists()
+    # a broken error file is one line and exit status 2, not a traceback
+    (us / "A-s0.errors.npz").write_text("not an archive")
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.main([*args, "--render-only", "--write", str(doc)])
+    assert e.value.code == 2
 
     schedules.main(
         [
@@ -265,9 +325,11 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
         }
         return res if points else res["mode"]
 
+    saved = []
     monkeypatch.setattr(loop, "train", fake_train)
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
     monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
+    monkeypatch.setattr(reproduce_ngsim, "save_run_errors", lambda *a: saved.append(a[2]))
     result = tmp_path / "F-s0.json"
     args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
     reproduce_ngsim.train_and_score(*args)
@@ -280,6 +342,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     assert test["best_mean"]["point"] == "mean" and test["best"]["point"] == "mode"
     # both points of the best checkpoint come from one pass; the last one is scored apart
     assert evals[-2:] == [("best", ("mode", "mean")), ("last", None)]
+    assert saved == [tmp_path / "F-s0.errors.npz"] * 2
 
 
 def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monkeypatch):
@@ -298,6 +361,7 @@ def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monke
 
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
     monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
+    monkeypatch.setattr(reproduce_ngsim, "save_run_errors", lambda *a: None)
     result = tmp_path / "F-s0.json"
     reproduce_ngsim.train_and_score("F-s0", None, tmp_path / "run", tmp_path, result, {})
     test = json.loads(result.read_text())["test"]

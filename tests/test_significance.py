@@ -15,7 +15,10 @@ from cdstraj_jax.evaluation.significance import (
     cluster_sums,
     collect_errors,
     compare,
+    load_errors,
     make_paired_bootstrap,
+    rmse_by_horizon,
+    save_errors,
 )
 
 F, HZ = 25, 5.0
@@ -205,3 +208,50 @@ def test_a_group_scores_the_mean_of_its_members_rmse():
     other = errors(x.sq, x.mask, x.agent_id + 1)
     with pytest.raises(InputError, match="same windows"):
         compare([x, other], ref, jax.random.key(0), sample_hz=HZ)
+
+
+def test_error_files_round_trip_and_give_the_tables_rmse(tmp_path):
+    e = random_errors(7)
+    path = tmp_path / "run.errors.npz"
+    save_errors(path, e, HZ)
+    got, hz = load_errors(path)
+    assert hz == HZ and not list(tmp_path.glob(".*"))  # no temporary file left behind
+    for k in ("sq", "mask", "agent_id", "t0"):
+        np.testing.assert_array_equal(getattr(got, k), getattr(e, k))
+        assert getattr(got, k).dtype == getattr(e, k).dtype, k
+    assert list(got.scene) == list(e.scene)
+    rmse = rmse_by_horizon(got, HZ)
+    np.testing.assert_allclose(rmse["5s"], np.sqrt(e.sq[:, 24].sum() / e.mask[:, 24].sum()))
+    # the same windows as the original: the bootstrap takes one against the other
+    r = compare(got, e, jax.random.key(0), sample_hz=HZ, num_resamples=10)
+    assert r["horizons"]["5s"]["gain"] == 0.0
+
+
+def test_rmse_by_horizon_is_none_without_true_positions():
+    mask = np.ones((3, F), bool)
+    mask[:, 24] = False
+    e = errors(np.where(mask, 1.0, 0.0), mask)
+    r = rmse_by_horizon(e, HZ)
+    assert r["5s"] is None and r["1s"] == 1.0
+
+
+def test_a_broken_error_file_names_the_file_and_field(tmp_path):
+    bad = tmp_path / "bad.errors.npz"
+    bad.write_text("not an archive")
+    with pytest.raises(InputError, match="bad.errors.npz: not a per-window error file"):
+        load_errors(bad)
+    e = random_errors(3)
+    np.savez(bad, sq=e.sq, mask=e.mask, scene=e.scene.astype(str), agent_id=e.agent_id, t0=e.t0)
+    with pytest.raises(InputError, match="field 'sample_hz': missing"):
+        load_errors(bad)
+    np.savez(
+        bad,
+        sq=e.sq,
+        mask=e.mask,
+        scene=e.scene.astype(str),
+        agent_id=e.agent_id[:-1],
+        t0=e.t0,
+        sample_hz=HZ,
+    )
+    with pytest.raises(InputError, match="field 'agent_id': 59 windows, 'sq' has 60"):
+        load_errors(bad)

@@ -20,7 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import tempfile
+import zipfile
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -73,6 +77,65 @@ def collect_errors(batches: Iterable[tuple[dict, np.ndarray]]) -> PointErrors:
     if not parts:
         raise InputError(None, "no windows to score (empty split)")
     return PointErrors(*(np.concatenate(col) for col in zip(*parts, strict=True)))
+
+
+ERROR_FIELDS = ("sq", "mask", "scene", "agent_id", "t0")
+
+
+def save_errors(path: str | os.PathLike, errors: PointErrors, sample_hz: float) -> None:
+    """Writes ``errors`` (and the windows' sample rate, Hz) to the ``.npz`` file ``path``.
+
+    Written to a temporary file in the same folder and renamed, so ``path`` is either the
+    previous file or the whole new one, never half of one.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            # scene names as fixed-width text, so the file loads without pickle
+            arrays = {k: np.asarray(getattr(errors, k)) for k in ERROR_FIELDS}
+            arrays["scene"] = arrays["scene"].astype(str)
+            np.savez(f, sample_hz=np.float64(sample_hz), **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_errors(path: str | os.PathLike) -> tuple[PointErrors, float]:
+    """Reads a :func:`save_errors` file: ``(errors, sample_hz)``.
+
+    Raises:
+        InputError: the file is not an ``.npz`` archive, lacks a field, or its fields disagree
+            on the number of windows.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise InputError(path, f"not a per-window error file ({type(e).__name__}: {e})") from e
+    for k in (*ERROR_FIELDS, "sample_hz"):
+        if k not in arrays:
+            raise InputError(path, f"field '{k}': missing")
+    errors = PointErrors(*(arrays[k] for k in ERROR_FIELDS))
+    windows = len(errors.sq)
+    for k in ERROR_FIELDS[1:]:
+        if len(arrays[k]) != windows:
+            raise InputError(path, f"field '{k}': {len(arrays[k])} windows, 'sq' has {windows}")
+    if errors.mask.shape != errors.sq.shape:
+        raise InputError(path, f"field 'mask': shape {errors.mask.shape}, 'sq' {errors.sq.shape}")
+    return errors, float(arrays["sample_hz"])
+
+
+def rmse_by_horizon(errors: PointErrors, sample_hz: float) -> dict[str, float | None]:
+    """``{"1s": RMSE, ...}`` in metres over every window (``None`` with no true position):
+    the table's RMSE from per-window errors (the bootstrap's ``w = 1``)."""
+    out = {}
+    for name, k in horizon_steps(sample_hz, errors.sq.shape[1]).items():
+        n = errors.mask[:, k].sum()
+        out[name] = float(np.sqrt(errors.sq[:, k].sum() / n)) if n else None
+    return out
 
 
 def clusters(errors: PointErrors) -> np.ndarray:
