@@ -223,11 +223,14 @@ def plot_run(
     from cdstraj_jax.models import cdstraj as model
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cfg, params, _ = load_run(workdir, which=which)
-    arrays = SampleDataset(data_dir).load(split)
+    ds = SampleDataset(data_dir)
+    # samples windowed for another model would be drawn under the wrong time axis, or fail
+    # deep inside the network: refused up front, as evaluate and predict refuse them
+    cfg, params, _ = load_run(workdir, which=which, data=ds)
+    arrays = ds.load(split)
     if len(arrays["agent_id"]) == 0:
         raise InputError(data_dir, f"split '{split}' has no samples")
+    out_dir.mkdir(parents=True, exist_ok=True)
     idx = pick_samples(arrays, num, seed=seed)
     batch = {k: v[idx] for k, v in arrays.items()}
     batch["sample_mask"] = np.ones(len(idx), bool)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -111,6 +112,22 @@ def test_plot_writes_pngs(run, capsys, tmp_path):
     assert len(paths) == 3 and paths[-1].endswith("training_curves.png")
     for p in paths:
         assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("command", ["evaluate", "predict", "plot"])
+def test_samples_windowed_for_another_model_are_refused(command, run, capsys, tmp_path):
+    if command == "plot":
+        pytest.importorskip("matplotlib")
+    other = tmp_path / "other"
+    write_samples(tiny_tracks(), other, dataclasses.replace(DATA_CFG, fut_len=DATA_CFG.fut_len - 5))
+    args = [command, "--workdir", str(run / "run"), "--data", str(other)]
+    if command != "evaluate":
+        args += ["--out", str(tmp_path / ("pred.parquet" if command == "predict" else "fig"))]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "manifest.json" in err[0]
+    assert f"'data_config.fut_len': samples have {DATA_CFG.fut_len - 5}" in err[0]
+    assert not (tmp_path / "pred.parquet").exists() and not (tmp_path / "fig").exists()
 
 
 def test_evaluate_refuses_a_foreign_workdir(tmp_path, run, capsys):

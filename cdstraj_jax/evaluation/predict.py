@@ -43,9 +43,8 @@ def predict_run(
     num_samples: int | None = None,
 ) -> dict:
     """Writes ``out`` (Parquet, atomically); returns ``{"rows", "out", "modes"}``."""
-    cfg, params, step = load_run(workdir, which=which)
     ds = SampleDataset(data_dir)
-    ds.check_compatible(cfg.data)
+    cfg, params, step = load_run(workdir, which=which, data=ds)
     bs = batch_size or cfg.train.eval_batch_size
     key = jax.random.key(seed)
     parts: dict[str, list] = {}
