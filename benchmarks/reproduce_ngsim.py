@@ -506,10 +506,12 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             boot = bootstrap_gain(errors, names, "cv") if which == "best" else None
             if boot is not None:
                 pct = int(round(100 * boot["level"]))
+                at5 = boot["horizons"]["5s"]
                 gains.append(
                     f"Gain over constant velocity ({label.strip('*')}, mean over seeds, "
                     f"{pct} % interval from {boot['resamples']} resamples of the "
-                    f"{boot['clusters']} test vehicles): "
+                    f"{boot['clusters']} test vehicles, {at5['clusters'] if at5 else 0} of "
+                    "them with a true position at 5 s): "
                     + ", ".join(f"{h[:-1]} s {fmt_gain(boot['horizons'][h])}" for h in HORIZONS)
                     + "."
                 )

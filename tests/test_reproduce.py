@@ -115,7 +115,7 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors():
     errors = {"cv": errs(1.0), "F-s0": errs(0.5625), "A-s0": errs(0.5625 / 0.81)}
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
     gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
-    assert "95 % interval from 2000 resamples of the 8 test vehicles" in gain
+    assert "95 % interval from 2000 resamples of the 8 test vehicles, 8 of them" in gain
     assert "5 s +25.0 % [+25.0, +25.0]" in gain and "1 s +25.0 % [+25.0, +25.0]" in gain
     assert "| 0.90 | 1.90 | 2.90 | 3.90 | 7.50 | 2.00 | 60 | +10.0 % [+10.0, +10.0] |" in text
     assert "F-s0's gain over the ablation at 5 s, paired" in text
