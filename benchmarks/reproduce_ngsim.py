@@ -25,7 +25,8 @@ config, then trains and evaluates, on the test split:
 
 Every run's best checkpoint also leaves its per-window test errors
 (``<out>/<dataset>/<name>.errors.npz``, :func:`cdstraj_jax.evaluation.significance.save_errors`;
-cached runs without one get it on the next invocation), so the tables carry vehicle-clustered
+a cached run without one gets it from the next invocation that names it, unless that is
+``--render-only``), so the tables carry vehicle-clustered
 bootstrap intervals: each group's gain over CV, and the full model's gain over each ablation at
 5 s. Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
 selection for free, and the best one once more at its mixture mean (``--point mean``) beside
@@ -253,30 +254,59 @@ def errors_path(result_path: Path) -> Path:
     return result_path.with_name(f"{result_path.stem}.errors.npz")
 
 
-def save_run_errors(predictor, samples: Path, path: Path, best: dict | None = None) -> None:
-    """Writes the per-window test errors of ``predictor`` (a workdir's best checkpoint at its
-    most probable mode, or a baseline's name) to ``path``.
+def rmse_mismatch(errors, sample_hz: float, best: dict) -> str | None:
+    """Where per-window errors disagree with a record's RMSE (relative 1e-3), or ``None``.
+
+    Args:
+        errors: :class:`~cdstraj_jax.evaluation.significance.PointErrors` of the test split.
+        sample_hz: the windows' sample rate, Hz.
+        best: the record's ``test.best`` result (its ``rmse_m`` in metres).
+    """
+    from cdstraj_jax.evaluation.significance import rmse_by_horizon
+
+    got = rmse_by_horizon(errors, sample_hz)
+    for h in HORIZONS:
+        want = best["rmse_m"][h]
+        if (want is None) != (got[h] is None) or (
+            want is not None and not np.isclose(got[h], want, rtol=1e-3)
+        ):
+            return f"per-window errors give RMSE {got[h]} m at {h}, the record {want} m"
+    return None
+
+
+def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict) -> bool:
+    """Writes the per-window test errors of a run's best checkpoint, or of a baseline, to
+    ``path``, if they give the record's RMSE.
 
     They come from a second prediction pass with the key :func:`evaluate_run` used, so they
-    must give the record's RMSE (``best``); a mismatch stops the job rather than put intervals
-    around other numbers than the table's.
+    must give the record's RMSE; otherwise nothing is written (with a warning), rather than
+    put intervals around other numbers than the table's (e.g. a run scored by an older
+    version, or on another CPU), and the table shows that run's plain gain.
+
+    Args:
+        predictor: a training workdir (its best checkpoint at the most probable mode) or a
+            baseline's name (``cv``, ``ca``).
+        samples: the sample directory whose test split is scored.
+        path: the ``.errors.npz`` file to write.
+        best: the record's ``test.best`` result.
+
+    Returns:
+        Whether the file was written.
     """
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation.evaluate import predictor_errors
-    from cdstraj_jax.evaluation.significance import rmse_by_horizon, save_errors
+    from cdstraj_jax.evaluation.significance import save_errors
 
     ds = SampleDataset(samples)
     errors = predictor_errors(str(predictor), ds, "test", which="best")
     hz = ds.data_config.sample_hz
-    if best is not None:
-        got = rmse_by_horizon(errors, hz)
-        for h in HORIZONS:
-            want = best["rmse_m"][h]
-            if (want is None) != (got[h] is None) or (
-                want is not None and not np.isclose(got[h], want, rtol=1e-3)
-            ):
-                sys.exit(f"{path}: per-window errors give RMSE {got[h]} at {h}, the record {want}")
+    problem = rmse_mismatch(errors, hz, best)
+    if problem:
+        path.unlink(missing_ok=True)  # an older file would stand for the new record
+        print(f"warning: {path}: not written: {problem}", file=sys.stderr, flush=True)
+        return False
     save_errors(path, errors, hz)
+    return True
 
 
 def fmt_row(result: dict) -> str:
@@ -318,6 +348,7 @@ def run_dataset(name: str, args, meta) -> None:
         if not path.exists():
             r = evaluate_baseline(b, SampleDataset(samples), base, "test")
             path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
+            errors_path(path).unlink(missing_ok=True)  # a new record: its errors are stale
         if not errors_path(path).exists():
             save_run_errors(
                 b, samples, errors_path(path), json.loads(path.read_text())["test"]["best"]
@@ -370,32 +401,56 @@ def load_results(out: Path) -> dict[str, dict]:
 
 
 def load_all_errors(out: Path) -> dict[str, tuple]:
-    """``{name: (PointErrors, sample_hz)}`` of every ``<name>.errors.npz`` under ``out``."""
+    """``{name: (PointErrors, sample_hz, path)}`` of every ``<name>.errors.npz`` in ``out``."""
     from cdstraj_jax.evaluation.significance import load_errors
 
     return {
-        p.name.removesuffix(".errors.npz"): load_errors(p) for p in sorted(out.glob("*.errors.npz"))
+        p.name.removesuffix(".errors.npz"): (*load_errors(p), p)
+        for p in sorted(out.glob("*.errors.npz"))
     }
 
 
-def bootstrap_gain(errors: dict, a: list[str], b: str) -> dict | None:
-    """The paired, vehicle-clustered bootstrap of the mean of runs ``a`` against ``b``
-    (:func:`cdstraj_jax.evaluation.significance.compare`), or ``None`` when one of them has
-    no per-window errors (e.g. it was scored by an older version of this script)."""
+def bootstrap_gain(res: dict, errors: dict, a: list[str], b: str) -> dict | None:
+    """The paired, vehicle-clustered bootstrap of the mean of runs ``a`` against ``b``.
+
+    Args:
+        res: the records (:func:`load_results`).
+        errors: ``{name: (PointErrors, sample_hz, path)}`` (:func:`load_all_errors`).
+        a: the runs averaged on side A (e.g. a model's seeds).
+        b: the reference (e.g. ``cv``).
+
+    Returns:
+        :func:`cdstraj_jax.evaluation.significance.compare`'s result, or ``None`` when one of
+        them has no per-window errors (e.g. it was scored by an older version of this script).
+
+    Raises:
+        InputError: an error file that does not give its record's RMSE, or error files of
+            other windows than each other's (both name the files).
+    """
+    from cdstraj_jax.errors import InputError
     from cdstraj_jax.evaluation.significance import compare
 
-    if b not in errors or not a or any(n not in errors for n in a):
+    names = [*a, b]
+    if not a or any(n not in errors for n in names):
         return None
+    for n in names:
+        problem = rmse_mismatch(*errors[n][:2], res[n]["test"]["best"]) if n in res else None
+        if problem:
+            raise InputError(errors[n][2], f"{problem} ({n}.json); rescore, or remove the file")
     import jax
 
-    return compare(
-        [errors[n][0] for n in a],
-        errors[b][0],
-        jax.random.key(BOOTSTRAP["seed"]),
-        sample_hz=errors[b][1],
-        num_resamples=BOOTSTRAP["num_resamples"],
-        level=BOOTSTRAP["level"],
-    )
+    try:
+        return compare(
+            [errors[n][0] for n in a],
+            errors[b][0],
+            jax.random.key(BOOTSTRAP["seed"]),
+            sample_hz=errors[b][1],
+            num_resamples=BOOTSTRAP["num_resamples"],
+            level=BOOTSTRAP["level"],
+        )
+    except InputError as e:
+        files = ", ".join(str(errors[n][2]) for n in names)
+        raise InputError(None, f"{files}: {e.message}") from e
 
 
 def fmt_gain(h: dict | None) -> str:
@@ -425,7 +480,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
     """The Markdown of one data set's tables; its heading at ``level`` (``###``).
 
     Args:
-        errors: ``{run name: (PointErrors, sample_hz)}`` (:func:`load_all_errors`); the gains
+        errors: ``{run name: (PointErrors, sample_hz, path)}`` (:func:`load_all_errors`); the gains
             over CV and the ablations' comparison get bootstrap intervals where they exist.
     """
     errors = errors or {}
@@ -503,7 +558,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             )
             if not cv:
                 continue
-            boot = bootstrap_gain(errors, names, "cv") if which == "best" else None
+            boot = bootstrap_gain(res, errors, names, "cv") if which == "best" else None
             if boot is not None:
                 pct = int(round(100 * boot["level"]))
                 at5 = boot["horizons"]["5s"]
@@ -539,7 +594,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             "|---|" + "---|" * (len(COMPONENTS) + 7),
         ]
         rows = ab + (["F-s0"] if "F-s0" in res else [])
-        paired = {n: bootstrap_gain(errors, ["F-s0"], n) for n in ab}
+        paired = {n: bootstrap_gain(res, errors, ["F-s0"], n) for n in ab}
         with_ci = any(v is not None for v in paired.values())
         if with_ci:
             lines[-2] += " full model's gain at 5 s |"

@@ -85,44 +85,57 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
     assert "mixture-mean" not in text  # old records have no best_mean score
 
 
-def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors():
-    from cdstraj_jax.evaluation.significance import PointErrors
+def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp_path):
+    from cdstraj_jax.errors import InputError
+    from cdstraj_jax.evaluation.significance import PointErrors, rmse_by_horizon
 
     rng = np.random.default_rng(0)
     n, f = 40, 25
     cv_sq = rng.gamma(2.0, 1.0, (n, f))
-
-    def errs(scale):
-        return PointErrors(
+    errors, res = {}, {}
+    no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
+    no_st = {k: k != "use_st_fusion" for _, k in reproduce_ngsim.COMPONENTS}
+    # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a 25 %
+    # gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A.
+    for name, scale, model in (
+        ("cv", 1.0, None),
+        ("F-s0", 0.5625, None),
+        ("A-s0", 0.5625 / 0.81, no_diffusion),
+        ("D-s0", 0.5, no_st),
+    ):
+        e = PointErrors(
             sq=cv_sq * scale,
             mask=np.ones((n, f), bool),
             scene=np.array(["s"] * n),
             agent_id=np.arange(n) % 8,
             t0=np.arange(n) * 0.1,
-        ), 5.0
-
-    res = {
-        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
-        "F-s0": fake_record("F-s0", [0.5, 1.0, 2.0, 3.0, 5.0], seed=0),
-        "A-s0": fake_record(
-            "A-s0",
-            [0.9, 1.9, 2.9, 3.9, 7.5],
-            model={k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS},
-        ),
-    }
-    # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a
-    # 25 % gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A
-    errors = {"cv": errs(1.0), "F-s0": errs(0.5625), "A-s0": errs(0.5625 / 0.81)}
+        )
+        rmse = rmse_by_horizon(e, 5.0)
+        res[name] = fake_record(name, [rmse[h] for h in reproduce_ngsim.HORIZONS], model=model)
+        errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
+    res["F-s0"]["test"]["best_mean"] = res["F-s0"]["test"]["best"]
+    del errors["D-s0"]  # scored before the records had errors: no interval in its row
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
-    gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
-    assert "95 % interval from 2000 resamples of the 8 test vehicles, 8 of them" in gain
-    assert "5 s +25.0 % [+25.0, +25.0]" in gain and "1 s +25.0 % [+25.0, +25.0]" in gain
-    assert "| 0.90 | 1.90 | 2.90 | 3.90 | 7.50 | 2.00 | 60 | +10.0 % [+10.0, +10.0] |" in text
+    gains = [x for x in text.splitlines() if x.startswith("Gain over constant velocity")]
+    assert "95 % interval from 2000 resamples of the 8 test vehicles, 8 of them" in gains[0]
+    assert "5 s +25.0 % [+25.0, +25.0]" in gains[0] and "1 s +25.0 % [+25.0, +25.0]" in gains[0]
+    # the mixture-mean point has no per-window errors of its own: a plain gain
+    assert "mixture mean): 1 s +25.0 %," in gains[1] and "[" not in gains[1]
+    table = [x for x in text.splitlines() if x.startswith("| A (") or x.startswith("| D (")]
+    assert table[0].endswith("| 60 | +10.0 % [+10.0, +10.0] |")
+    assert table[1].endswith("| 60 | – |")
+    header = next(x for x in text.splitlines() if x.startswith("| model | diffusion"))
+    assert all(x.count("|") == header.count("|") for x in table)
     assert "F-s0's gain over the ablation at 5 s, paired" in text
+    # an error file that does not give its record's RMSE is refused, naming the file
+    res["A-s0"]["test"]["best"]["rmse_m"]["5s"] *= 1.01
+    with pytest.raises(InputError, match=r"A-s0.errors.npz: per-window errors give RMSE .* 5s"):
+        reproduce_ngsim.render_dataset("us101", res, errors=errors)
+    res["A-s0"]["test"]["best"]["rmse_m"]["5s"] /= 1.01
     # without the errors of every member, the gain is the plain one, without an interval
     del errors["F-s0"]
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
-    assert "5 s +37.5 %." in text and "interval" not in text
+    assert "5 s +25.0 %." in text and "interval" not in text
 
 
 def test_render_names_every_machine_the_runs_came_from():
@@ -196,7 +209,7 @@ def test_write_doc_replaces_only_between_markers(tmp_path):
 
 
 @pytest.mark.slow
-def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
+def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, capsys):
     out, doc = tmp_path / "out", tmp_path / "results.md"
     sets = [a for s in TINY_SETS for a in ("--set", s)]
     args = ["--out", str(out), "--dataset", "us101", "--seeds", "0", "--ablations", "A"]
@@ -234,9 +247,12 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim):
     assert (us / "A-s0.errors.npz").exists()
     # a broken error file is one line and exit status 2, not a traceback
     (us / "A-s0.errors.npz").write_text("not an archive")
+    capsys.readouterr()
     with pytest.raises(SystemExit) as e:
         reproduce_ngsim.main([*args, "--render-only", "--write", str(doc)])
     assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "A-s0.errors.npz: not a per-window error file" in err[0]
 
     schedules.main(
         [

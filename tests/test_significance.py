@@ -253,5 +253,35 @@ def test_a_broken_error_file_names_the_file_and_field(tmp_path):
         t0=e.t0,
         sample_hz=HZ,
     )
-    with pytest.raises(InputError, match="field 'agent_id': 59 windows, 'sq' has 60"):
+    with pytest.raises(InputError, match=r"field 'agent_id': shape \(59,\), 'sq' has 60 windows"):
         load_errors(bad)
+    np.savez(
+        bad,
+        sq=e.sq,
+        mask=e.mask.astype(float),
+        scene=e.scene.astype(str),
+        agent_id=e.agent_id,
+        t0=e.t0,
+        sample_hz=HZ,
+    )
+    with pytest.raises(InputError, match="field 'mask': float64"):
+        load_errors(bad)
+    np.save(tmp_path / "lone.npy", e.sq)
+    (tmp_path / "lone.npy").rename(bad)
+    with pytest.raises(InputError, match="bad.errors.npz: not a per-window error file"):
+        load_errors(bad)
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    path = tmp_path / "run.errors.npz"
+    save_errors(path, random_errors(1), HZ)
+    before = path.read_bytes()
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", broken)
+    with pytest.raises(OSError, match="disk full"):
+        save_errors(path, random_errors(2), HZ)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["run.errors.npz"]

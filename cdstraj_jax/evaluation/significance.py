@@ -21,10 +21,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Iterable, Sequence
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +30,7 @@ import numpy as np
 
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation.metrics import horizon_steps
+from cdstraj_jax.io import atomic_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,54 +82,71 @@ ERROR_FIELDS = ("sq", "mask", "scene", "agent_id", "t0")
 
 
 def save_errors(path: str | os.PathLike, errors: PointErrors, sample_hz: float) -> None:
-    """Writes ``errors`` (and the windows' sample rate, Hz) to the ``.npz`` file ``path``.
+    """Writes ``errors`` to the ``.npz`` file ``path``, atomically.
 
-    Written to a temporary file in the same folder and renamed, so ``path`` is either the
-    previous file or the whole new one, never half of one.
+    Args:
+        path: the destination; it holds the :class:`PointErrors` fields (``sq`` ``[windows,
+            F]`` m², ``mask`` ``[windows, F]``, ``scene``, ``agent_id``, ``t0`` ``[windows]``)
+            and ``sample_hz``.
+        errors: one predictor's per-window errors.
+        sample_hz: the windows' sample rate, Hz (it maps horizons to future steps).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            # scene names as fixed-width text, so the file loads without pickle
-            arrays = {k: np.asarray(getattr(errors, k)) for k in ERROR_FIELDS}
-            arrays["scene"] = arrays["scene"].astype(str)
-            np.savez(f, sample_hz=np.float64(sample_hz), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    arrays = {k: np.asarray(getattr(errors, k)) for k in ERROR_FIELDS}
+    # scene names as fixed-width text, so that the file loads without pickle
+    arrays["scene"] = arrays["scene"].astype(str)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        # through the open file: np.savez would append ".npz" to the temporary name
+        np.savez(f, sample_hz=np.float64(sample_hz), **arrays)
 
 
 def load_errors(path: str | os.PathLike) -> tuple[PointErrors, float]:
-    """Reads a :func:`save_errors` file: ``(errors, sample_hz)``.
+    """Reads a :func:`save_errors` file.
+
+    Args:
+        path: the ``.npz`` file.
+
+    Returns:
+        ``(errors, sample_hz)``: the :class:`PointErrors` and the sample rate, Hz.
 
     Raises:
-        InputError: the file is not an ``.npz`` archive, lacks a field, or its fields disagree
-            on the number of windows.
+        InputError: the file is not an ``.npz`` archive, lacks a field, or a field has the
+            wrong shape or type (naming the file and the field).
     """
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as e:
+        # a lone .npy loads as an array, which is not a context manager (TypeError)
         raise InputError(path, f"not a per-window error file ({type(e).__name__}: {e})") from e
     for k in (*ERROR_FIELDS, "sample_hz"):
         if k not in arrays:
             raise InputError(path, f"field '{k}': missing")
-    errors = PointErrors(*(arrays[k] for k in ERROR_FIELDS))
-    windows = len(errors.sq)
-    for k in ERROR_FIELDS[1:]:
-        if len(arrays[k]) != windows:
-            raise InputError(path, f"field '{k}': {len(arrays[k])} windows, 'sq' has {windows}")
-    if errors.mask.shape != errors.sq.shape:
-        raise InputError(path, f"field 'mask': shape {errors.mask.shape}, 'sq' {errors.sq.shape}")
-    return errors, float(arrays["sample_hz"])
+    sq, mask, hz = arrays["sq"], arrays["mask"], arrays["sample_hz"]
+    if sq.ndim != 2 or not np.issubdtype(sq.dtype, np.floating):
+        raise InputError(path, f"field 'sq': {sq.dtype} of shape {sq.shape}, not [windows, F]")
+    if mask.shape != sq.shape or mask.dtype != bool:
+        raise InputError(path, f"field 'mask': {mask.dtype} {mask.shape}, not bool {sq.shape}")
+    for k in ERROR_FIELDS[2:]:
+        if arrays[k].shape != (len(sq),):
+            raise InputError(
+                path, f"field '{k}': shape {arrays[k].shape}, 'sq' has {len(sq)} windows"
+            )
+    if hz.shape != () or not np.issubdtype(hz.dtype, np.number) or not np.isfinite(hz) or hz <= 0:
+        raise InputError(path, f"field 'sample_hz': {hz!r} is not a positive rate")
+    return PointErrors(*(arrays[k] for k in ERROR_FIELDS)), float(hz)
 
 
 def rmse_by_horizon(errors: PointErrors, sample_hz: float) -> dict[str, float | None]:
-    """``{"1s": RMSE, ...}`` in metres over every window (``None`` with no true position):
-    the table's RMSE from per-window errors (the bootstrap's ``w = 1``)."""
+    """The table's RMSE at 1–5 s from per-window errors (the bootstrap at ``w = 1``).
+
+    Args:
+        errors: one predictor's per-window errors.
+        sample_hz: the windows' sample rate, Hz.
+
+    Returns:
+        ``{"1s": RMSE, ...}`` in metres over every window; ``None`` where no window has a
+        true position.
+    """
     out = {}
     for name, k in horizon_steps(sample_hz, errors.sq.shape[1]).items():
         n = errors.mask[:, k].sum()
