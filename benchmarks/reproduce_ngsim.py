@@ -309,6 +309,14 @@ def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict
     return True
 
 
+def backfill_errors(predictor: str | Path, samples: Path, result_path: Path) -> None:
+    """Gives a record scored before the records had per-window errors (or whose errors were
+    dropped) its ``.errors.npz``, from its recorded best result (:func:`save_run_errors`)."""
+    if not errors_path(result_path).exists():
+        best = json.loads(result_path.read_text())["test"]["best"]
+        save_run_errors(predictor, samples, errors_path(result_path), best)
+
+
 def fmt_row(result: dict) -> str:
     r = result["rmse_m"]
     return " / ".join("–" if r[h] is None else f"{r[h]:.2f}" for h in HORIZONS)
@@ -349,10 +357,7 @@ def run_dataset(name: str, args, meta) -> None:
             r = evaluate_baseline(b, SampleDataset(samples), base, "test")
             path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
             errors_path(path).unlink(missing_ok=True)  # a new record: its errors are stale
-        if not errors_path(path).exists():
-            save_run_errors(
-                b, samples, errors_path(path), json.loads(path.read_text())["test"]["best"]
-            )
+        backfill_errors(b, samples, path)
     for run_name, overrides in experiments(args):
         result_path = out / f"{run_name}.json"
         cfg = run_config(base, overrides)
@@ -362,10 +367,8 @@ def run_dataset(name: str, args, meta) -> None:
         run_cfg = override(cfg, [f"train.init_from={pre_dir}"]) if pre else cfg
         if is_cached(result_path, to_dict(run_cfg)):
             workdir = out / "runs" / run_name
-            # runs scored before the records had per-window errors get them now
-            if not errors_path(result_path).exists() and (workdir / "checkpoints").exists():
-                rec = json.loads(result_path.read_text())
-                save_run_errors(workdir, samples, errors_path(result_path), rec["test"]["best"])
+            if (workdir / "checkpoints").exists():
+                backfill_errors(workdir, samples, result_path)
             continue
         if pre:
             pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
