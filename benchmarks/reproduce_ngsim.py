@@ -28,7 +28,7 @@ Every run's best checkpoint also leaves its per-window test errors
 a cached run without one gets it from the next invocation that names it, unless that is
 ``--render-only``), so the tables carry vehicle-clustered
 bootstrap intervals: each group's gain over CV, and the full model's gain over each ablation at
-5 s. Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
+4 and 5 s. Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
 selection for free, and the best one once more at its mixture mean (``--point mean``) beside
 the paper's most probable mode. Each finished run leaves ``<out>/<dataset>/<name>.json``; a
 rerun skips finished runs and resumes interrupted ones from their checkpoints, so the job can
@@ -77,6 +77,9 @@ GROUPS = (
 )
 """Runs reported as mean ± std over their seeds: (name prefix, row label)."""
 BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
+PAIRED_HORIZONS = ("4s", "5s")
+"""Where the ablation table pairs the full model with each ablation: the goal's horizon, and
+4 s, whose 495 US-101 test windows (52 vehicles) judge far more finely than 5 s's 36."""
 BOOTSTRAP = {"num_resamples": 2000, "level": 0.95, "seed": 0}
 """The tables' intervals: as ``cdstraj compare``'s defaults."""
 
@@ -600,8 +603,8 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
         paired = {n: bootstrap_gain(res, errors, ["F-s0"], n) for n in ab}
         with_ci = any(v is not None for v in paired.values())
         if with_ci:
-            lines[-2] += " full model's gain at 5 s |"
-            lines[-1] += "---|"
+            lines[-2] += "".join(f" full model's gain at {h[:-1]} s |" for h in PAIRED_HORIZONS)
+            lines[-1] += "---|" * len(PAIRED_HORIZONS)
         for n in rows:
             r = res[n]
             mc = r["config"]["model"]
@@ -610,12 +613,16 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             row = f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |"
             if with_ci:
                 boot = paired.get(n)
-                row += f" {fmt_gain(boot['horizons']['5s']) if boot else '–'} |"
+                row += "".join(
+                    f" {fmt_gain(boot['horizons'][h]) if boot else '–'} |" for h in PAIRED_HORIZONS
+                )
             lines.append(row)
         if with_ci:
             lines += [
                 "",
-                "The last column is F-s0's gain over the ablation at 5 s, paired on the same "
+                "The last columns are F-s0's gain over the ablation at "
+                + " and ".join(h[:-1] for h in PAIRED_HORIZONS)
+                + " s, paired on the same "
                 f"test vehicles, {int(round(100 * BOOTSTRAP['level']))} % interval from "
                 f"{BOOTSTRAP['num_resamples']} resamples of vehicles (positive: the full model "
                 "is better; one seed each, so the seeds' spread is not in it).",

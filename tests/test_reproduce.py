@@ -122,11 +122,11 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     # the mixture-mean point has no per-window errors of its own: a plain gain
     assert "mixture mean): 1 s +25.0 %," in gains[1] and "[" not in gains[1]
     table = [x for x in text.splitlines() if x.startswith("| A (") or x.startswith("| D (")]
-    assert table[0].endswith("| 60 | +10.0 % [+10.0, +10.0] |")
-    assert table[1].endswith("| 60 | – |")
+    assert table[0].endswith("| 60 | +10.0 % [+10.0, +10.0] | +10.0 % [+10.0, +10.0] |")
+    assert table[1].endswith("| 60 | – | – |")
     header = next(x for x in text.splitlines() if x.startswith("| model | diffusion"))
     assert all(x.count("|") == header.count("|") for x in table)
-    assert "F-s0's gain over the ablation at 5 s, paired" in text
+    assert "F-s0's gain over the ablation at 4 and 5 s, paired" in text
     # an error file that does not give its record's RMSE is refused, naming the file
     res["A-s0"]["test"]["best"]["rmse_m"]["5s"] *= 1.01
     with pytest.raises(InputError, match=r"A-s0.errors.npz: per-window errors give RMSE .* 5s"):
@@ -237,7 +237,7 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, cap
             np.testing.assert_allclose(got[h], recs[n]["test"]["best"]["rmse_m"][h], rtol=1e-5)
     gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
     assert "95 % interval from 2000 resamples" in gain and "5 s " in gain and "[" in gain
-    assert "full model's gain at 5 s |" in text
+    assert "full model's gain at 4 s | full model's gain at 5 s |" in text
     # A rerun finds every run cached and trains nothing; a run scored before the records had
     # errors (here: its file removed) gets them without being retrained.
     (us / "A-s0.errors.npz").unlink()
