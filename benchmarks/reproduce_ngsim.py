@@ -24,18 +24,19 @@ config, then trains and evaluates, on the test split:
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best checkpoint also leaves its per-window test errors
-(``<out>/<dataset>/<name>.errors.npz``, :func:`cdstraj_jax.evaluation.significance.save_errors`;
-a cached run without one gets it from the next invocation that names it, unless that is
-``--render-only``), so the tables carry vehicle-clustered
-bootstrap intervals: each group's gain over CV, and the full model's gain over each ablation at
-4 and 5 s. Every run's best *and* last checkpoints are scored, which measures early stopping / checkpoint
-selection for free, and the best one once more at its mixture mean (``--point mean``) beside
-the paper's most probable mode. Each finished run leaves ``<out>/<dataset>/<name>.json``; a
-rerun skips finished runs and resumes interrupted ones from their checkpoints, so the job can
-be split over sessions. ``--render-only`` just rewrites the tables from the JSON files. The
-tables go between the ``reproduce_ngsim`` markers of ``--write`` with the commit, seeds and
-wall times; ``--block NAME`` writes them between ``reproduce_ngsim_NAME`` markers instead, so a
-recipe study (``--set`` overrides, its own ``--out``) sits beside the main tables.
+(``<out>/<dataset>/<name>.errors.npz``,
+:func:`cdstraj_jax.evaluation.significance.save_errors`; a cached run without one gets it from
+the next invocation that names it, unless that is ``--render-only``), so the tables carry
+vehicle-clustered bootstrap intervals: each group's gain over CV, and the full model's gain
+over each ablation at 4 and 5 s. Every run's best *and* last checkpoints are scored, which
+measures early stopping / checkpoint selection for free, and the best one once more at its
+mixture mean (``--point mean``) beside the paper's most probable mode. Each finished run leaves
+``<out>/<dataset>/<name>.json``; a rerun skips finished runs and resumes interrupted ones from
+their checkpoints, so the job can be split over sessions. ``--render-only`` just rewrites the
+tables from the JSON files. The tables go between the ``reproduce_ngsim`` markers of
+``--write`` with the commit, seeds and wall times; ``--block NAME`` writes them between
+``reproduce_ngsim_NAME`` markers instead, so a recipe study (``--set`` overrides, its own
+``--out``) sits beside the main tables.
 """
 
 from __future__ import annotations
