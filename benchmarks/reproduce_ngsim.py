@@ -483,6 +483,88 @@ def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, lis
     return vals.mean(0), vals.std(0), sorted(r["config"]["train"]["seed"] for r in recs)
 
 
+PER_RUN_KEYS = frozenset({"name", "train.seed", "train.init_from"})
+"""Config keys each run sets for itself (its seed, the checkpoint it starts from), never drift."""
+PRETRAIN_KEYS = frozenset({"train.mse_epochs", "train.nll_epochs", "train.early_stopping_patience"})
+"""What :func:`pretrain_config` sets from the command line: part of the pre-training's recipe."""
+MISSING = "<missing>"
+"""A :func:`config_drift` value: the record has no such key (it predates it)."""
+
+
+def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]], list[str]]:
+    """Where the runs' recorded configs differ from what today's config file would give them.
+
+    Each run's expected config is rebuilt from the data set's config file as it is now, with the
+    run's own overrides (ablation letter, ``train.*``; for ``sumo-pretrain`` its epochs and no
+    early stopping), so the result is what to ``--set`` to retrain the runs as they were: e.g.
+    a block rendered after the config file moved on. Records whose config lacks a whole section
+    (written by hand or by tests) are skipped.
+
+    Args:
+        name: the data set (:data:`DATASETS`).
+        res: the records (:func:`load_results`).
+
+    Returns:
+        ``({"dotted.key": {recorded value as JSON: [run, ...]}}, [every run compared])``; the
+        value is :data:`MISSING` for a record without the key (it predates it).
+    """
+    from cdstraj_jax.config import config_diff, load_config, to_dict
+
+    base = load_config(str(REPO / DATASETS[name][0]))
+    sections = set(to_dict(base))
+    drift: dict[str, dict[str, list[str]]] = {}
+    compared = []
+    for run, rec in sorted(res.items()):
+        got = rec.get("config")
+        if not isinstance(got, dict) or not sections <= set(got):
+            continue
+        compared.append(run)
+        if run == "sumo-pretrain":
+            want, skip = base, PER_RUN_KEYS | PRETRAIN_KEYS
+        else:
+            want, skip = run_config(base, rec.get("overrides", {})), PER_RUN_KEYS
+        for key, (was, _now) in config_diff(got, to_dict(want)).items():
+            if key in skip:
+                continue
+            section, _, leaf = key.rpartition(".")
+            parent = got
+            for k in section.split(".") if section else ():
+                parent = parent.get(k, {}) if isinstance(parent, dict) else {}
+            value = json.dumps(was) if leaf in parent else MISSING
+            drift.setdefault(key, {}).setdefault(value, []).append(run)
+    return drift, compared
+
+
+def fmt_drift(name: str, drift: dict[str, dict[str, list[str]]], compared: list[str]) -> str:
+    """One sentence on :func:`config_drift`: what the runs were trained with, against today."""
+    from cdstraj_jax.config import load_config, to_dict
+
+    cfg_path = DATASETS[name][0]
+    if not drift:
+        return (
+            f"Every run here has today's `{cfg_path}` config, apart from its own seed, ablation "
+            "and pre-training."
+        )
+    now = to_dict(load_config(str(REPO / cfg_path)))
+    parts = []
+    for key, by_value in sorted(drift.items()):
+        cur = now
+        for k in key.split("."):
+            cur = cur.get(k) if isinstance(cur, dict) else None
+        was = []
+        for value, runs in sorted(by_value.items()):
+            text = f"no `{key}` (older record)" if value == MISSING else f"`{key}={value}`"
+            if len(runs) < len(compared):
+                text += f" ({', '.join(runs)})"
+            was.append(text)
+        parts.append(f"{' or '.join(was)}, now {json.dumps(cur)}")
+    return (
+        f"Against today's `{cfg_path}` these runs were trained with "
+        + "; ".join(parts)
+        + ". `--set` those values (and a fresh `--out`) to retrain them as they were."
+    )
+
+
 def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = None) -> list[str]:
     """The Markdown of one data set's tables; its heading at ``level`` (``###``).
 
@@ -511,17 +593,20 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
     distinct = set(runs.values())
     if len(distinct) == 1 and distinct != {()}:
         lines += [
-            "Config overrides of every run here: "
-            + ", ".join(f"`{a}`" for a in distinct.pop())
-            + f" (against `{DATASETS[name][0]}`).",
+            "Every run here was trained by an invocation with "
+            + ", ".join(f"`--set {a}`" for a in distinct.pop())
+            + ".",
             "",
         ]
     elif len(distinct) > 1:  # runs made by invocations with different --set share this --out
         per_run = "; ".join(
-            f"{n}: " + (", ".join(f"`{a}`" for a in sets) if sets else "none")
+            f"{n}: " + (", ".join(f"`--set {a}`" for a in sets) if sets else "none")
             for n, sets in runs.items()
         )
-        lines += [f"Config overrides (against `{DATASETS[name][0]}`) by run: {per_run}.", ""]
+        lines += [f"The invocations' overrides by run: {per_run}.", ""]
+    drift, compared = config_drift(name, res)
+    if compared:
+        lines += [fmt_drift(name, drift, compared), ""]
     pre = res.get("sumo-pretrain")
     if pre and pre.get("data", "bundled SUMO") != "bundled SUMO":
         lines += [

@@ -162,12 +162,13 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
     assert "| CDSTraj (this code), mixture-mean point | 5.00 ± 1.00 |" in text
     assert "(CDSTraj (this code), mean over seeds, mixture mean): 1 s" in text
     assert "5 s +37.5 %" in text  # 1 − 5/8
-    assert "every run here: `train.nll_epochs=12` (against `configs/ngsim.py`)" in text
+    assert "Every run here was trained by an invocation with `--set train.nll_epochs=12`." in text
     # runs of different invocations in one --out are listed one by one, not as the first one's
     res["F-s1"]["sets"] = []
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
-    assert "every run here" not in text
-    assert "by run: F-s0: `train.nll_epochs=12`; F-s1: none." in text
+    assert "Every run here" not in text
+    assert "by run: F-s0: `--set train.nll_epochs=12`; F-s1: none." in text
+    assert "today's" not in text  # partial configs (hand-written records): no drift line
 
 
 def test_block_markers_keep_a_recipe_study_apart(tmp_path):
@@ -480,3 +481,54 @@ def test_every_sumo_seed_shares_one_pretraining_config():
     )
     assert [n for n, _ in reproduce_ngsim.experiments(only)] == ["sumo-s2"]
     assert to_dict(reproduce_ngsim.pretrain_config(base, only)) == pre
+
+
+def test_render_says_what_the_runs_differ_in_from_todays_config():
+    """A block rendered after the config file moved on says what to --set to retrain its runs."""
+    from cdstraj_jax.config import load_config, override, to_dict
+
+    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
+    args = reproduce_ngsim.build_parser().parse_args(["--studies", "sumo", "--sumo-seeds", "1"])
+
+    def record(name, cfg, overrides):
+        rec = fake_record(name, [0.5, 1.0, 2.0, 3.0, 5.0])
+        return {**rec, "config": to_dict(cfg), "overrides": overrides}
+
+    sumo = {"train.seed": 1, "pretrain": "sumo-pretrain"}
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "F-s0": record("F-s0", override(base, ["train.seed=0"]), {"train.seed": 0}),
+        "A-s0": record(
+            "A-s0",
+            reproduce_ngsim.run_config(base, {"ablation": "A", "train.seed": 0}),
+            {"ablation": "A", "train.seed": 0},
+        ),
+        "sumo-pretrain": record("sumo-pretrain", reproduce_ngsim.pretrain_config(base, args), {}),
+        "sumo-s1": record(
+            "sumo-s1",
+            override(base, ["train.seed=1", "train.init_from=runs/x/sumo-pretrain"]),
+            sumo,
+        ),
+    }
+    # the runs' own seeds, ablations, pre-training epochs and init_from are not drift
+    assert reproduce_ngsim.config_drift("us101", res) == ({}, sorted(set(res) - {"cv"}))
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "Every run here has today's `configs/ngsim.py` config, apart from" in text
+    # one run trained with an older value, one whose record predates a key
+    res["F-s0"]["config"]["model"]["cv_lookback_frames"] = 3
+    del res["A-s0"]["config"]["train"]["early_stopping_per_stage"]
+    drift, compared = reproduce_ngsim.config_drift("us101", res)
+    assert drift == {
+        "model.cv_lookback_frames": {"3": ["F-s0"]},
+        "train.early_stopping_per_stage": {reproduce_ngsim.MISSING: ["A-s0"]},
+    }
+    line = next(x for x in reproduce_ngsim.render_dataset("us101", res) if "today's" in x)
+    assert "`model.cv_lookback_frames=3` (F-s0), now 1;" in line
+    assert "no `train.early_stopping_per_stage` (older record) (A-s0), now true." in line
+    # a value every run shares is not followed by the list of runs
+    for n in ("A-s0", "sumo-pretrain", "sumo-s1"):
+        res[n]["config"]["model"]["cv_lookback_frames"] = 3
+    drift, _ = reproduce_ngsim.config_drift("us101", res)
+    assert drift["model.cv_lookback_frames"] == {"3": compared}
+    line = next(x for x in reproduce_ngsim.render_dataset("us101", res) if "today's" in x)
+    assert "with `model.cv_lookback_frames=3`, now 1;" in line
