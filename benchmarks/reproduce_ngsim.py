@@ -3,7 +3,8 @@
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
-        [--studies mirror sumo] [--sumo-seeds 0] [--pretrain-epochs MSE NLL]
+        [--studies mirror sumo] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
+        [--pretrain-epochs MSE NLL]
         [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
         [--only MODEL ...] [--write docs/results.md] [--render-only] [--block NAME]
 
@@ -20,7 +21,9 @@ config, then trains and evaluates, on the test split:
   ~17k training windows), or on a table of ``cdstraj simulate`` (``--pretrain-data``, e.g. the
   congested ``configs/sumo_us101.py``, windowed with a ``t0`` every ``--pretrain-t0-stride``
   frames), then fine-tuned on the data set with the config's whole schedule
-  (``train.init_from``), once per ``--sumo-seeds`` (default 0);
+  (``train.init_from``), once per ``--sumo-seeds`` (default 0, 1, 2); the pre-training's own
+  seed is ``--pretrain-seed`` (default 1, the seed of every pre-training in the current
+  tables), so which fine-tuning seeds are asked for never changes it;
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best checkpoint also leaves its per-window test errors
@@ -73,8 +76,8 @@ COMPONENTS = (
     ("maneuver dec.", "use_maneuver_decoder"),
 )
 GROUPS = (
-    ("F-s", "**CDSTraj (this code)**"),
-    ("sumo-s", "CDSTraj, SUMO pre-trained then fine-tuned"),
+    ("sumo-s", "**CDSTraj (this code), SUMO pre-trained then fine-tuned**"),
+    ("F-s", "CDSTraj (this code), trained from scratch"),
 )
 """Runs reported as mean ± std over their seeds: (name prefix, row label)."""
 BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
@@ -138,11 +141,12 @@ def run_config(base, overrides: dict):
 
 def pretrain_config(base, args):
     """The SUMO pre-training's config, shared by every ``--sumo-seeds`` fine-tuning: ``base``
-    with ``--pretrain-epochs``, no early stopping, and the first fine-tuning seed as its seed.
+    with ``--pretrain-epochs``, no early stopping, and ``--pretrain-seed``.
 
     It must not depend on which fine-tuning asks for it: derived from each fine-tuning's own
     config (as before), it took that run's seed, so the second seed found the first one's
-    cached pre-training "of another config" and stopped.
+    cached pre-training "of another config" and stopped. Until ``--pretrain-seed`` it took the
+    first ``--sumo-seeds`` value, so the order of the seeds on the command line changed it.
     """
     from cdstraj_jax.config import override
 
@@ -150,7 +154,7 @@ def pretrain_config(base, args):
     cfg = override(
         base,
         [
-            f"train.seed={args.sumo_seeds[0]}",
+            f"train.seed={args.pretrain_seed}",
             "train.early_stopping_patience=null",
             f"train.mse_epochs={mse_e}",
             f"train.nll_epochs={nll_e}",
@@ -838,8 +842,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--sumo-seeds",
         nargs="+",
         type=int,
-        default=[0],
+        default=[0, 1, 2],
         help="fine-tuning seeds after the (shared) SUMO pre-training",
+    )
+    p.add_argument(
+        "--pretrain-seed",
+        type=int,
+        default=1,
+        help="seed of the SUMO pre-training (default 1: every pre-training in the current tables)",
     )
     p.add_argument("--only", nargs="*", help="run only these names (e.g. F-s0 A-s0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -159,8 +159,9 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
         res[n]["test"]["best_mean"] = mean
         res[n]["sets"] = ["train.nll_epochs=12"]
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
-    assert "| CDSTraj (this code), mixture-mean point | 5.00 ± 1.00 |" in text
-    assert "(CDSTraj (this code), mean over seeds, mixture mean): 1 s" in text
+    label = "CDSTraj (this code), trained from scratch"
+    assert f"| {label}, mixture-mean point | 5.00 ± 1.00 |" in text
+    assert f"({label}, mean over seeds, mixture mean): 1 s" in text
     assert "5 s +37.5 %" in text  # 1 − 5/8
     assert "Every run here was trained by an invocation with `--set train.nll_epochs=12`." in text
     # runs of different invocations in one --out are listed one by one, not as the first one's
@@ -414,12 +415,16 @@ def test_render_reports_sumo_seeds_as_their_own_row():
         "sumo-s1": fake_record("sumo-s1", [0.6, 1.0, 1.8, 2.6, 5.0], seed=1),
     }
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
-    row = "| CDSTraj, SUMO pre-trained then fine-tuned | 0.50 ± 0.10 |"
+    row = "| **CDSTraj (this code), SUMO pre-trained then fine-tuned** | 0.50 ± 0.10 |"
     assert row in text and "2 (seeds 0, 1) |" in text
-    assert "(CDSTraj, SUMO pre-trained then fine-tuned, mean over seeds): 1 s +50.0 %" in text
+    label = "CDSTraj (this code), SUMO pre-trained then fine-tuned"
+    assert f"({label}, mean over seeds): 1 s +50.0 %" in text
+    # the headline recipe's row comes first
+    assert text.index(row) < text.index("| CDSTraj (this code), trained from scratch |")
     # the pre-training run is not one of the fine-tuning seeds
     assert (
-        "| **CDSTraj (this code)** | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 | 1 (seed 0) |" in text
+        "| CDSTraj (this code), trained from scratch | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 "
+        "| 1 (seed 0) |" in text
     )
 
 
@@ -481,6 +486,17 @@ def test_every_sumo_seed_shares_one_pretraining_config():
     )
     assert [n for n, _ in reproduce_ngsim.experiments(only)] == ["sumo-s2"]
     assert to_dict(reproduce_ngsim.pretrain_config(base, only)) == pre
+    # Nor does the seeds' order: the pre-training's seed is its own (--pretrain-seed, default 1).
+    for seeds in (["0", "1", "2"], ["2", "0"]):
+        other = reproduce_ngsim.build_parser().parse_args(
+            ["--studies", "sumo", "--sumo-seeds", *seeds]
+        )
+        assert to_dict(reproduce_ngsim.pretrain_config(base, other)) == pre
+    seed0 = reproduce_ngsim.build_parser().parse_args(["--pretrain-seed", "0"])
+    assert reproduce_ngsim.pretrain_config(base, seed0).train.seed == 0
+    # the default command fine-tunes seeds 0, 1 and 2 after the pre-training
+    default = dict(reproduce_ngsim.experiments(reproduce_ngsim.build_parser().parse_args([])))
+    assert [n for n in default if n.startswith("sumo-s")] == ["sumo-s0", "sumo-s1", "sumo-s2"]
 
 
 def test_render_says_what_the_runs_differ_in_from_todays_config():
