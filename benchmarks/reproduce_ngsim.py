@@ -757,6 +757,16 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             f"{'; '.join(machines)}.",
             "",
         ]
+        copied = {}
+        for n, r in sorted(res.items()):
+            if r.get("copied_from"):
+                copied.setdefault(r["copied_from"], []).append(n)
+        for src, names in copied.items():
+            lines += [
+                f"{', '.join(names)}: trained under `{src}` by an invocation with the same "
+                "config, and copied here (with the path of the checkpoint they start from).",
+                "",
+            ]
     return lines
 
 

@@ -146,6 +146,11 @@ def test_render_names_every_machine_the_runs_came_from():
     res["F-s1"]["machine"] = "x86_64, AMD EPYC, 2 CPU cores"
     footer = [x for x in reproduce_ngsim.render_dataset("us101", res) if "trainings" in x]
     assert footer and footer[0].endswith("; test machine; x86_64, AMD EPYC, 2 CPU cores.")
+    # runs trained under another --out and copied in say where they came from
+    res["F-s1"]["copied_from"] = "runs/tune/long/us101"
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "F-s1: trained under `runs/tune/long/us101` by an invocation with the same" in text
+    assert "F-s0: trained under" not in text
 
 
 def test_render_adds_the_mixture_mean_row_and_the_overrides():
