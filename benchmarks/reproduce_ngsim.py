@@ -495,6 +495,15 @@ MISSING = "<missing>"
 """A :func:`config_drift` value: the record has no such key (it predates it)."""
 
 
+def dotted_get(d: dict, key: str) -> tuple[bool, object]:
+    """``(present, value)`` of ``"section.leaf"`` in a nested config dict (``None`` if absent)."""
+    for k in key.split("."):
+        if not isinstance(d, dict) or k not in d:
+            return False, None
+        d = d[k]
+    return True, d
+
+
 def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]], list[str]]:
     """Where the runs' recorded configs differ from what today's config file would give them.
 
@@ -530,11 +539,7 @@ def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]],
         for key, (was, _now) in config_diff(got, to_dict(want)).items():
             if key in skip:
                 continue
-            section, _, leaf = key.rpartition(".")
-            parent = got
-            for k in section.split(".") if section else ():
-                parent = parent.get(k, {}) if isinstance(parent, dict) else {}
-            value = json.dumps(was) if leaf in parent else MISSING
+            value = json.dumps(was) if dotted_get(got, key)[0] else MISSING
             drift.setdefault(key, {}).setdefault(value, []).append(run)
     return drift, compared
 
@@ -552,9 +557,7 @@ def fmt_drift(name: str, drift: dict[str, dict[str, list[str]]], compared: list[
     now = to_dict(load_config(str(REPO / cfg_path)))
     parts = []
     for key, by_value in sorted(drift.items()):
-        cur = now
-        for k in key.split("."):
-            cur = cur.get(k) if isinstance(cur, dict) else None
+        cur = dotted_get(now, key)[1]
         was = []
         for value, runs in sorted(by_value.items()):
             text = f"no `{key}` (older record)" if value == MISSING else f"`{key}={value}`"
