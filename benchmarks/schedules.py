@@ -1,7 +1,7 @@
 """The schedule study: accuracy against wall time for noise schedules × reverse samplers.
 
 Usage:
-    python benchmarks/schedules.py [--out runs/reproduce/us101] [--base F-s0]
+    python benchmarks/schedules.py [--out runs/reproduce/us101] [--base sumo-s0]
         [--schedules linear cosine sigmoid] [--samplers ddpm:100 ddim:50 ddim:20 ddim:10 ddim:5]
         [--finetune-epochs 2] [--plugin my_schedules.py] [--write docs/results.md]
         [--plot docs/figures/schedules.png]
@@ -24,11 +24,19 @@ Adding a schedule or a sampler: register it in a Python file with
 :func:`cdstraj_jax.diffusion.register_beta_schedule` or
 :func:`cdstraj_jax.diffusion.register_sampler`, pass the file with ``--plugin`` and its name
 with ``--schedules`` / ``--samplers name:steps``, and rerun this command.
+
+Caching. Each study's fine-tunes and scored rows live in ``<out>/schedules/<study>/``, where
+``<study>`` names the base run and the fine-tuning settings (``sumo-s0-ft1-lr0.0003-clip5.0``),
+so changing ``--base``, ``--finetune-epochs``, ``--finetune-lr`` or ``--clip-x0`` starts a new
+study instead of reusing another one's models. Each fine-tune records a fingerprint of the base
+run it started from (its config and best checkpoint step); if the base has been retrained since,
+the study is refused (exit status 2) rather than mixing models.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import json
 import sys
@@ -70,16 +78,52 @@ class FullFutureSplit:
             yield batch
 
 
+def study_dir(out: Path, base: str, epochs: int, lr: float, clip: float | None) -> Path:
+    """``<out>/schedules/<study>``: one cache per base run and fine-tuning settings."""
+    return out / "schedules" / f"{base}-ft{epochs}-lr{lr:g}-clip{clip}"
+
+
+def base_fingerprint(base_dir: Path) -> str:
+    """What identifies the base run a fine-tune starts from: its config and best checkpoint.
+
+    Raises:
+        InputError: ``base_dir`` is not a trained run (no ``config.json`` or best checkpoint).
+    """
+    from cdstraj_jax.errors import InputError
+
+    config, best = base_dir / "config.json", base_dir / "checkpoints" / "best"
+    if not config.exists() or not best.is_dir():
+        raise InputError(base_dir, "--base: not a trained run (no config.json or best checkpoint)")
+    steps = sorted(p.name for p in best.iterdir() if p.name.isdigit())
+    h = hashlib.sha256(config.read_bytes())
+    h.update(",".join(steps).encode())
+    return h.hexdigest()[:16]
+
+
 def finetune(
     out: Path, base: str, schedule: str, epochs: int, lr: float, clip: float | None
 ) -> Path:
-    """``<out>/schedules/<schedule>``: the base run fine-tuned under ``schedule`` (cached)."""
+    """``<study>/<schedule>``: the base run fine-tuned under ``schedule`` (cached).
+
+    Raises:
+        InputError: the cached fine-tune started from another version of the base run.
+    """
     from cdstraj_jax.config import from_dict, override
+    from cdstraj_jax.errors import InputError
     from cdstraj_jax.training.loop import train
 
     base_dir = out / "runs" / base
-    workdir = out / "schedules" / schedule
-    if (workdir / "done.json").exists():
+    workdir = study_dir(out, base, epochs, lr, clip) / schedule
+    fingerprint = base_fingerprint(base_dir)
+    done = workdir / "done.json"
+    if done.exists():
+        was = json.loads(done.read_text()).get("base_fingerprint")
+        if was != fingerprint:
+            raise InputError(
+                done,
+                f"base_fingerprint: fine-tuned from another {base} ({was}, now {fingerprint}); "
+                "remove this directory to rerun the study",
+            )
         return workdir
     cfg = from_dict(json.loads((base_dir / "config.json").read_text()))
     cfg = override(
@@ -105,8 +149,16 @@ def finetune(
     )
     if summary["status"] != "done":
         sys.exit(f"fine-tuning {schedule}: {summary['status']}; rerun to resume")
-    (workdir / "done.json").write_text(
-        json.dumps({"train_s": time.perf_counter() - t0, "summary": summary}, default=str)
+    done.write_text(
+        json.dumps(
+            {
+                "train_s": time.perf_counter() - t0,
+                "summary": summary,
+                "base": base,
+                "base_fingerprint": fingerprint,
+            },
+            default=str,
+        )
     )
     return workdir
 
@@ -193,7 +245,9 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/reproduce/us101")
-    p.add_argument("--base", default="F-s0")
+    p.add_argument(
+        "--base", default="sumo-s0", help="the run under <out>/runs to fine-tune (the headline's)"
+    )
     p.add_argument("--schedules", nargs="+", default=["linear", "cosine", "sigmoid"])
     p.add_argument(
         "--samplers", nargs="+", default=["ddpm:100", "ddim:50", "ddim:20", "ddim:10", "ddim:5"]
@@ -211,6 +265,21 @@ def main(argv=None):
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--plot", default=str(REPO / "docs" / "figures" / "schedules.png"))
     args = p.parse_args(argv)
+    for spec in args.samplers:
+        method, _, steps = spec.partition(":")
+        if not method or not steps.isdigit() or int(steps) < 1:
+            p.error(f"--samplers {spec}: expected name:steps, e.g. ddim:20")
+    from cdstraj_jax.errors import InputError
+
+    try:
+        run(args, argv)
+    except InputError as e:  # e.g. a stale fine-tune: one line, exit status 2
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def run(args, argv: list[str]) -> None:
+    """The study of :func:`main`'s parsed ``args``: fine-tune, score (both cached), write."""
     for i, f in enumerate(args.plugin):
         spec = importlib.util.spec_from_file_location(f"cdstraj_plugin_{i}", f)
         spec.loader.exec_module(importlib.util.module_from_spec(spec))
@@ -222,12 +291,14 @@ def main(argv=None):
 
     out = Path(args.out)
     data = FullFutureSplit(SampleDataset(out / "samples"), "test")
-    cache = out / "schedules" / "results.jsonl"
+    study = study_dir(out, args.base, args.finetune_epochs, args.finetune_lr, args.clip_x0)
+    study.mkdir(parents=True, exist_ok=True)
+    cache = study / "results.jsonl"
     done = {}
     if cache.exists():
         for line in cache.read_text().splitlines():
             r = json.loads(line)
-            done[(r["schedule"], r["method"], r["steps"])] = r
+            done[(r["schedule"], r["method"], r["steps"], r.get("seed", 0))] = r
     rows = []
     head = commit()
     for sched in args.schedules:
@@ -237,7 +308,7 @@ def main(argv=None):
         run = None  # (cfg, params), restored once per schedule and only if a row is missing
         for spec in args.samplers:
             method, steps = spec.split(":")
-            k = (sched, method, int(steps))
+            k = (sched, method, int(steps), args.seed)
             if k not in done:
                 if run is None:
                     run = load_run(workdir, which="last")[:2]
@@ -245,6 +316,7 @@ def main(argv=None):
                     "schedule": sched,
                     "method": method,
                     "steps": int(steps),
+                    "seed": args.seed,
                     "commit": head,
                     "machine": provenance.machine(),
                 }

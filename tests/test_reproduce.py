@@ -261,29 +261,32 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "A-s0.errors.npz: not a per-window error file" in err[0]
 
-    schedules.main(
-        [
-            "--out",
-            str(us),
-            "--schedules",
-            "cosine",
-            "--samplers",
-            "ddim:2",
-            "--finetune-epochs",
-            "1",
-            "--write",
-            str(doc),
-            "--plot",
-            str(tmp_path / "sched.png"),
-        ]
-    )
-    rows = [json.loads(x) for x in (us / "schedules" / "results.jsonl").read_text().splitlines()]
+    sched_args = [
+        "--out",
+        str(us),
+        "--base",
+        "F-s0",
+        "--schedules",
+        "cosine",
+        "--samplers",
+        "ddim:2",
+        "--finetune-epochs",
+        "1",
+        "--write",
+        str(doc),
+        "--plot",
+        str(tmp_path / "sched.png"),
+    ]
+    schedules.main(sched_args)
+    study = schedules.study_dir(us, "F-s0", 1, 3e-4, 5.0)
+    assert study.name == "F-s0-ft1-lr0.0003-clip5.0"
+    rows = [json.loads(x) for x in (study / "results.jsonl").read_text().splitlines()]
     assert [(r["schedule"], r["method"], r["steps"]) for r in rows] == [("cosine", "ddim", 2)]
     assert np.isfinite(rows[0]["rmse_5s_m"]) and rows[0]["seconds"] > 0
     # the clip (5 units = 25 m by default) keeps the cosine units near their neighbours
     assert rows[0]["nbr_min_fde_m"] < 60.0
     assert rows[0]["machine"] == provenance.machine()
-    cfg = json.loads((us / "schedules" / "cosine" / "config.json").read_text())
+    cfg = json.loads((study / "cosine" / "config.json").read_text())
     assert cfg["diffusion"]["schedule"] == "cosine" and cfg["diffusion"]["clip_x0"] == 5.0
     assert cfg["train"]["init_from"].endswith("F-s0")
     text = doc.read_text()
@@ -291,6 +294,40 @@ def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, cap
     assert "### NGSIM US-101" in text  # the study did not overwrite the reproduce tables
     assert text.index(reproduce_ngsim.END) < text.index(schedules.BEGIN)
     assert (tmp_path / "sched.png").stat().st_size > 1000
+    # A base retrained since (here: another best step) is refused, not mixed into the study.
+    stale = us / "runs" / "F-s0" / "checkpoints" / "best" / "999999"
+    stale.mkdir()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        schedules.main(sched_args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cosine/done.json" in err[0] and "base_fingerprint" in err[0]
+    assert len((study / "results.jsonl").read_text().splitlines()) == 1  # nothing appended
+
+
+def test_each_base_and_finetuning_setting_has_its_own_schedule_cache(tmp_path):
+    dirs = {
+        schedules.study_dir(tmp_path, base, ep, lr, clip)
+        for base, ep, lr, clip in [
+            ("sumo-s0", 1, 3e-4, 5.0),
+            ("F-s0", 1, 3e-4, 5.0),
+            ("sumo-s0", 2, 3e-4, 5.0),
+            ("sumo-s0", 1, 1e-4, 5.0),
+            ("sumo-s0", 1, 3e-4, None),
+        ]
+    }
+    assert len(dirs) == 5 and all(d.parent == tmp_path / "schedules" for d in dirs)
+
+
+def test_schedule_study_refuses_a_bad_sampler_or_base(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        schedules.main(["--out", str(tmp_path), "--samplers", "ddim"])
+    assert e.value.code == 2 and "--samplers ddim: expected name:steps" in capsys.readouterr().err
+    from cdstraj_jax.errors import InputError
+
+    with pytest.raises(InputError, match="nope: --base: not a trained run"):
+        schedules.base_fingerprint(tmp_path / "runs" / "nope")
 
 
 def test_full_future_split_keeps_only_windows_with_a_5s_truth():
