@@ -6,6 +6,7 @@ Everything is drawn in the target's agent frame (metres; x forward along the tar
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 
@@ -146,36 +147,84 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
     return records
 
 
-def plot_training_curves(path: str | os.PathLike, records: list[dict]) -> None:
+# Validation metrics grouped by unit, so that no panel mixes metres with nats or shares.
+VALIDATION_PANELS = (
+    ("validation RMSE (m)", lambda k: k.startswith("val_rmse_") and k.endswith("_m")),
+    ("validation displacement (m)", lambda k: k.endswith("_m")),
+    ("validation NLL (nats)", lambda k: "nll" in k),
+    ("validation maneuver accuracy", lambda k: k.endswith("_accuracy")),
+    ("validation, other", lambda k: True),
+)
+
+
+def group_validation_keys(keys) -> dict[str, list[str]]:
+    """``{panel title: keys}``: each ``val_*`` key in the first panel of
+    :data:`VALIDATION_PANELS` that takes it; empty panels are left out."""
+    groups: dict[str, list[str]] = {}
+    for k in sorted(keys):
+        title = next(t for t, takes in VALIDATION_PANELS if takes(k))
+        groups.setdefault(title, []).append(k)
+    return {t: groups[t] for t, _ in VALIDATION_PANELS if t in groups}
+
+
+def plot_training_curves(
+    path: str | os.PathLike, records: list[dict], best_metric: str = "val_rmse_mean_m"
+) -> None:
     """Loss per step (by stage) and validation metrics per epoch, to a PNG.
+
+    One panel for the training loss, then one per unit (:func:`group_validation_keys`). A
+    dotted line marks where a new training stage starts (MSE → NLL), and a grey line the epoch
+    with the lowest ``best_metric`` (the one that picks the best checkpoint).
 
     Args:
         records: metrics records with ``kind`` ``"step"`` (``step``, ``loss``, ``stage``) or
-            ``"epoch"`` (``step``, ``val_loss`` and any ``val_rmse_5s`` etc.).
+            ``"epoch"`` (``step``, ``val_loss`` and any ``val_rmse_5s_m`` etc.).
+        best_metric: the validation key whose minimum is marked (skipped if absent).
     """
     plt = _plt()
     steps = [r for r in records if r.get("kind") == "step"]
     epochs = [r for r in records if r.get("kind") == "epoch"]
     if not steps:
         raise InputError(None, "no step records to plot")
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
-    for stage in sorted({r.get("stage", "train") for r in steps}):
+    groups = group_validation_keys({k for r in epochs for k in r if k.startswith("val_")})
+    n = 1 + len(groups)
+    ncols = min(n, 3)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 3.8 * nrows), dpi=110)
+    axes = np.atleast_1d(axes).ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    stages = list(dict.fromkeys(r.get("stage", "train") for r in steps))
+    for stage in stages:
         rs = [r for r in steps if r.get("stage", "train") == stage]
         axes[0].plot([r["step"] for r in rs], [r["loss"] for r in rs], lw=0.8, label=stage)
-    axes[0].set_xlabel("step")
     axes[0].set_ylabel("training loss")
     axes[0].set_yscale("symlog")
+    boundaries = [
+        b["step"] for a, b in itertools.pairwise(steps) if a.get("stage") != b.get("stage")
+    ]
+    scored = [r for r in epochs if r.get(best_metric) is not None]
+    best_step = min(scored, key=lambda r: r[best_metric])["step"] if scored else None
+    for ax, (title, keys) in zip(axes[1:n], groups.items(), strict=True):
+        # horizons in order, coloured light to dark, so 1 s … 5 s read as a sequence
+        colors = plt.cm.viridis(np.linspace(0.0, 0.85, len(keys)))
+        for k, c in zip(keys, colors, strict=True):
+            rs = [r for r in epochs if r.get(k) is not None]
+            style = dict(color="k", ls="--") if k == best_metric else dict(color=c)
+            label = k.removeprefix("val_")
+            ax.plot(
+                [r["step"] for r in rs], [r[k] for r in rs], marker="o", ms=3, label=label, **style
+            )
+        ax.set_ylabel(title)
+        ax.legend(fontsize=7, ncol=2 if len(keys) > 4 else 1)
+    for ax in axes[:n]:
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        for b in boundaries:
+            ax.axvline(b, color="k", ls=":", lw=0.8)
+        if best_step is not None:
+            ax.axvline(best_step, color="0.5", lw=2, alpha=0.4)
     axes[0].legend()
-    axes[0].grid(alpha=0.3)
-    keys = sorted({k for r in epochs for k in r if k.startswith("val_")})
-    for k in keys:
-        rs = [r for r in epochs if k in r and r[k] is not None]
-        axes[1].plot([r["step"] for r in rs], [r[k] for r in rs], marker="o", ms=3, label=k)
-    axes[1].set_xlabel("step")
-    axes[1].set_ylabel("validation")
-    axes[1].grid(alpha=0.3)
-    if keys:
-        axes[1].legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

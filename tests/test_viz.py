@@ -9,7 +9,11 @@ pytest.importorskip("matplotlib")
 
 from cdstraj_jax.config import DataConfig  # noqa: E402
 from cdstraj_jax.data.windows import grid_scene, iter_scene_rows, scene_samples  # noqa: E402
-from cdstraj_jax.viz import plot_scene, plot_training_curves  # noqa: E402
+from cdstraj_jax.viz import (  # noqa: E402
+    group_validation_keys,
+    plot_scene,
+    plot_training_curves,
+)
 from tests.conftest import build_tracks, straight_agent  # noqa: E402
 
 
@@ -48,3 +52,48 @@ def test_training_curves(tmp_path):
     out = tmp_path / "curves.png"
     plot_training_curves(out, records)
     assert png_size(out)[0] > 800
+
+
+def test_validation_panels_never_mix_units():
+    keys = [
+        "val_rmse_5s_m",
+        "val_rmse_1s_m",
+        "val_rmse_mean_m",
+        "val_ade_m",
+        "val_nbr_min_fde_m",
+        "val_nll",
+        "val_lat_accuracy",
+        "val_lon_accuracy",
+        "val_loss",
+    ]
+    assert group_validation_keys(keys) == {
+        "validation RMSE (m)": ["val_rmse_1s_m", "val_rmse_5s_m", "val_rmse_mean_m"],
+        "validation displacement (m)": ["val_ade_m", "val_nbr_min_fde_m"],
+        "validation NLL (nats)": ["val_nll"],
+        "validation maneuver accuracy": ["val_lat_accuracy", "val_lon_accuracy"],
+        "validation, other": ["val_loss"],
+    }
+    assert group_validation_keys(["val_nll"]) == {"validation NLL (nats)": ["val_nll"]}
+
+
+def test_training_curves_with_every_panel_and_a_stage_change(tmp_path):
+    records = [
+        {"kind": "step", "step": i, "loss": 10.0 / (i + 1), "stage": "mse" if i < 10 else "nll"}
+        for i in range(20)
+    ]
+    records += [
+        {
+            "kind": "epoch",
+            "step": 5 * e,
+            "val_rmse_1s_m": 1.0,
+            "val_rmse_mean_m": 3.0 - e,
+            "val_ade_m": 2.0,
+            "val_nll": None if e == 0 else 1.0,  # the MSE stage has no NLL
+            "val_lat_accuracy": 0.9,
+        }
+        for e in range(4)
+    ]
+    out = tmp_path / "curves.png"
+    plot_training_curves(out, records)
+    w, h = png_size(out)
+    assert w > 1500 and h > 700  # 2 rows of 3 panels
