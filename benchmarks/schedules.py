@@ -191,7 +191,8 @@ def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> s
         "",
         f"Written by `python benchmarks/schedules.py {' '.join(argv)}` (generated). "
         f"{meta['windows']} test windows with a true 5 s position; K = {rows[0]['num_units']} "
-        f"units; each schedule's model is `{meta['base']}` fine-tuned {meta['epochs']} epochs "
+        f"units; each schedule's model is `{meta['base']}` fine-tuned {meta['epochs']} "
+        f"epoch{'' if meta['epochs'] == 1 else 's'} "
         f"under it, x̂₀ clipped to ±{meta['clip']} diffusion units (`diffusion.clip_x0`); "
         f"scored at commit `{meta['commit']}`, {meta['machine']}.",
         "",
