@@ -3,7 +3,7 @@
 Usage:
     python benchmarks/schedules.py [--out runs/reproduce/us101] [--base sumo-s0]
         [--schedules linear cosine sigmoid] [--samplers ddpm:100 ddim:50 ddim:20 ddim:10 ddim:5]
-        [--finetune-epochs 2] [--plugin my_schedules.py] [--write docs/results.md]
+        [--finetune-epochs 1] [--plugin my_schedules.py] [--write docs/results.md]
         [--plot docs/figures/schedules.png]
 
 Protocol. The denoiser ``ε_θ(x, δ, C)`` is conditioned on the step index, so a model trained
@@ -253,7 +253,7 @@ def main(argv=None):
     p.add_argument(
         "--samplers", nargs="+", default=["ddpm:100", "ddim:50", "ddim:20", "ddim:10", "ddim:5"]
     )
-    p.add_argument("--finetune-epochs", type=int, default=2)
+    p.add_argument("--finetune-epochs", type=int, default=1)
     p.add_argument("--finetune-lr", type=float, default=3e-4)
     p.add_argument(
         "--clip-x0",
