@@ -12,6 +12,7 @@ import os
 
 import numpy as np
 
+from cdstraj_jax.config import TrainConfig
 from cdstraj_jax.data.windows import LAT_CLASSES, LON_CLASSES
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.io import atomic_path
@@ -168,7 +169,7 @@ def group_validation_keys(keys) -> dict[str, list[str]]:
 
 
 def plot_training_curves(
-    path: str | os.PathLike, records: list[dict], best_metric: str = "val_rmse_mean_m"
+    path: str | os.PathLike, records: list[dict], best_metric: str = TrainConfig.best_metric
 ) -> None:
     """Loss per step (by stage) and validation metrics per epoch, to a PNG.
 
@@ -179,7 +180,8 @@ def plot_training_curves(
     Args:
         records: metrics records with ``kind`` ``"step"`` (``step``, ``loss``, ``stage``) or
             ``"epoch"`` (``step``, ``val_loss`` and any ``val_rmse_5s_m`` etc.).
-        best_metric: the validation key whose minimum is marked (skipped if absent).
+        best_metric: the validation key whose minimum is marked (skipped if absent): the
+            run's ``train.best_metric``.
     """
     plt = _plt()
     steps = [r for r in records if r.get("kind") == "step"]
@@ -305,6 +307,6 @@ def plot_run(
     metrics = Path(workdir) / "metrics.jsonl"
     if metrics.exists():
         path = out_dir / "training_curves.png"
-        plot_training_curves(path, read_jsonl(metrics))
+        plot_training_curves(path, read_jsonl(metrics), cfg.train.best_metric)
         written.append(str(path))
     return written
