@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +14,26 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CDSTRAJ_SHARED_DATA", REPO.parent / "shared" / "data"))
 COMMONROAD_NGSIM = SHARED_DATA / "commonroad-ngsim"
+
+# One persistent XLA compilation cache per test session. Many tests train the same tiny config
+# through fresh jitted closures (a new run, a resume, a CLI subprocess), and each used to
+# recompile the same train step (~40 s on 2 cores); the cache is keyed by the compiled
+# program, so only identical programs share an executable. The directory is new for every
+# session and removed at its end, so nothing compiled outlives the code that built it. The
+# environment carries it into the tests' subprocesses.
+_XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+# LLVM's optimisation of the generated CPU code is about 40 % of a train step's compile time
+# and none of its meaning: the tests check what programs compute, not how fast, so they compile
+# at level 0 (benchmarks and training keep XLA's default).
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0"
+
+import jax  # noqa: E402  (after the environment it reads)
+
+jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 @pytest.fixture(scope="session")

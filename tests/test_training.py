@@ -167,7 +167,8 @@ def steps_per_epoch_of(samples):
 SHARDED = textwrap.dedent(
     """
     import os, sys, json
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=2"
     import jax, numpy as np
     sys.path.insert(0, {repo!r})
     from cdstraj_jax.data.dataset import SampleDataset
