@@ -242,6 +242,14 @@ def plot_rows(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+def sampler_spec(spec: str) -> tuple[str, int]:
+    """``"ddim:20"`` -> ``("ddim", 20)``: a ``--samplers`` entry, checked once, at parsing."""
+    method, _, steps = spec.partition(":")
+    if not method or not steps.isdigit() or int(steps) < 1:
+        raise argparse.ArgumentTypeError(f"{spec}: expected name:steps, e.g. ddim:20")
+    return method, int(steps)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -251,7 +259,11 @@ def main(argv=None):
     )
     p.add_argument("--schedules", nargs="+", default=["linear", "cosine", "sigmoid"])
     p.add_argument(
-        "--samplers", nargs="+", default=["ddpm:100", "ddim:50", "ddim:20", "ddim:10", "ddim:5"]
+        "--samplers",
+        nargs="+",
+        type=sampler_spec,
+        default=[("ddpm", 100), ("ddim", 50), ("ddim", 20), ("ddim", 10), ("ddim", 5)],
+        help="name:steps entries, e.g. ddpm:100 ddim:5",
     )
     p.add_argument("--finetune-epochs", type=int, default=1)
     p.add_argument("--finetune-lr", type=float, default=3e-4)
@@ -266,10 +278,6 @@ def main(argv=None):
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--plot", default=str(REPO / "docs" / "figures" / "schedules.png"))
     args = p.parse_args(argv)
-    for spec in args.samplers:
-        method, _, steps = spec.partition(":")
-        if not method or not steps.isdigit() or int(steps) < 1:
-            p.error(f"--samplers {spec}: expected name:steps, e.g. ddim:20")
     from cdstraj_jax.errors import InputError
 
     try:
@@ -307,21 +315,20 @@ def run(args, argv: list[str]) -> None:
             out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
         )
         run = None  # (cfg, params), restored once per schedule and only if a row is missing
-        for spec in args.samplers:
-            method, steps = spec.split(":")
-            k = (sched, method, int(steps), args.seed)
+        for method, steps in args.samplers:
+            k = (sched, method, steps, args.seed)
             if k not in done:
                 if run is None:
                     run = load_run(workdir, which="last")[:2]
                 r = {
                     "schedule": sched,
                     "method": method,
-                    "steps": int(steps),
+                    "steps": steps,
                     "seed": args.seed,
                     "commit": head,
                     "machine": provenance.machine(),
                 }
-                r |= score(*run, data, method, int(steps), args.seed)
+                r |= score(*run, data, method, steps, args.seed)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
                 done[k] = r

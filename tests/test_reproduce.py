@@ -323,7 +323,10 @@ def test_each_base_and_finetuning_setting_has_its_own_schedule_cache(tmp_path):
 def test_schedule_study_refuses_a_bad_sampler_or_base(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         schedules.main(["--out", str(tmp_path), "--samplers", "ddim"])
-    assert e.value.code == 2 and "--samplers ddim: expected name:steps" in capsys.readouterr().err
+    assert (
+        e.value.code == 2
+        and "argument --samplers: ddim: expected name:steps" in capsys.readouterr().err
+    )
     from cdstraj_jax.errors import InputError
 
     with pytest.raises(InputError, match="nope: --base: not a trained run"):
