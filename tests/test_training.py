@@ -289,6 +289,9 @@ def scripted_validation(monkeypatch, *, per_stage: bool):
         early_stopping_patience=2,
         early_stopping_per_stage=per_stage,
         tensorboard=False,
+        # Only the epoch-end (and interrupt) checkpoints, which hold the patience count; the
+        # periodic ones cost an orbax save each and test nothing here.
+        checkpoint_every_steps=10_000,
     )
     return dataclasses.replace(CFG, train=tc), restart
 
