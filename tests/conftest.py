@@ -19,8 +19,9 @@ COMMONROAD_NGSIM = SHARED_DATA / "commonroad-ngsim"
 # through fresh jitted closures (a new run, a resume, a CLI subprocess), and each used to
 # recompile the same train step (~40 s on 2 cores); the cache is keyed by the compiled
 # program, so only identical programs share an executable. The directory is new for every
-# session and removed at its end, so nothing compiled outlives the code that built it. The
-# environment carries it into the tests' subprocesses.
+# session and removed at its end, so nothing compiled outlives the code that built it. JAX reads
+# these variables when it is imported, which pytest does only after this file, and the
+# environment carries them into the tests' subprocesses.
 _XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")
 atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
