@@ -224,6 +224,11 @@ class TrainConfig:
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
             count start fresh. ``None``: parameters from ``seed``.
+        ema_decay: keep an exponential moving average of the parameters with this decay
+            (warmed up as ``min(decay, (1 + step) / (10 + step))``, the DDPM code's rule) and
+            validate, keep as best and evaluate the average instead of the raw parameters, as
+            diffusion models are evaluated (score_sde, DDPM: 0.9999 over ~10⁶ steps).
+            ``None``: no average.
     """
 
     data_dir: str | None = None
@@ -254,6 +259,7 @@ class TrainConfig:
     early_stopping_per_stage: bool = True
     tensorboard: bool = True
     init_from: str | None = None
+    ema_decay: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -334,3 +334,96 @@ def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, sam
     assert part["status"] == "interrupted"
     again = loop.train(cfg, tmp_path / "b", samples, progress=False, resume=True)
     assert (again["status"], again["step"]) == (full["status"], full["step"])
+
+
+EMA_CFG = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, ema_decay=0.9))
+
+
+def test_ema_decay_warms_up_to_its_cap():
+    got = loop.ema_decay_at(0.99, np.array([0, 8, 90, 10_000]))
+    chex.assert_trees_all_close(got, np.array([0.1, 0.5, 0.91, 0.99]), atol=1e-6, rtol=0)
+
+
+def test_ema_update_is_the_polyak_average():
+    from cdstraj_jax.models.cdstraj import Params
+
+    ema = Params(state={"w": np.array([1.0, 2.0]), "b": np.array(4.0)}, config=CFG)
+    new = Params(state={"w": np.array([3.0, -2.0]), "b": np.array(0.0)}, config=CFG)
+    out = loop.ema_update(ema, new, np.float32(0.75))
+    chex.assert_trees_all_close(
+        out.state, {"w": np.array([1.5, 1.0]), "b": np.array(3.0)}, atol=1e-6, rtol=0
+    )
+    assert out.config is CFG
+    with pytest.raises(InputError, match=r"train.ema_decay: 1.5 is not in \(0, 1\)"):
+        bad = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, ema_decay=1.5))
+        loop.init_state(bad, loop.make_optimizer(bad, 1))
+
+
+def test_train_step_keeps_the_moving_average_of_the_parameters(samples):
+    """Three steps: the state's average is the recursion over the parameters each step made,
+    with the warmed-up decay, and evaluation reads the average."""
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    total = 2 * steps_per_epoch_of(samples)  # what train() asks of compiled_steps: reused there
+    opt, mesh, steps = loop.compiled_steps(EMA_CFG, total, tuple(jax.devices()))
+    state = loop.init_state(EMA_CFG, opt)
+    chex.assert_trees_all_close(leaves(state), jax.tree.map(np.asarray, state.ema.state))
+    batches = loop.train_batch(SampleDataset(samples), EMA_CFG, 0)
+    key = jax.random.key(5)
+    expect = jax.tree.map(np.asarray, state.ema.state)
+    for i in range(3):
+        _, batch = next(batches)
+        state, _ = steps["mse"](state, loop._device_batch(batch, mesh), key)
+        d = float(loop.ema_decay_at(0.9, i))
+        expect = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p, expect, leaves(state))
+    ema = jax.tree.map(np.asarray, state.ema.state)
+    chex.assert_trees_all_close(ema, expect, atol=1e-6, rtol=1e-5)
+    gap = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), ema, leaves(state))
+    assert max(jax.tree.leaves(gap)) > 1e-4  # the average lags the parameters
+    assert state.eval_params is state.ema
+
+
+def test_a_run_with_an_average_keeps_and_evaluates_it(tmp_path, samples):
+    from cdstraj_jax.evaluation.evaluate import load_run
+
+    out = loop.train(EMA_CFG, tmp_path / "ema", samples, progress=False)
+    assert out["status"] == "done"
+    ck = Checkpointer(tmp_path / "ema")
+    opt = loop.make_optimizer(EMA_CFG, 1)
+    best, _ = ck.restore(loop.init_state(EMA_CFG, opt), which="best")
+    # A target without the average cannot take this checkpoint: a one-line error.
+    with pytest.raises(InputError, match="parameters the model lacks, e.g. '.ema"):
+        ck.restore(loop.init_state(CFG, opt), which="best")
+    ck.close()
+    _, params, _ = load_run(tmp_path / "ema")
+    chex.assert_trees_all_close(
+        jax.tree.map(np.asarray, params.state), jax.tree.map(np.asarray, best.ema.state)
+    )
+    gap = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), params.state, best.params.state)
+    assert max(jax.tree.leaves(gap)) > 1e-4
+
+
+def test_checkpoints_without_an_average_keep_their_layout(tmp_path):
+    """A state without ``ema`` is written as before the field existed (``step``, ``params``,
+    ``opt_state``) and restores; one with it restores it."""
+    import orbax.checkpoint as ocp
+
+    opt = loop.make_optimizer(CFG, 1)
+    state = loop.init_state(CFG, opt)
+    ck = Checkpointer(tmp_path / "r")
+    ck.save(1, state, {"epoch": 0})
+    ck.close()
+    meta = ocp.StandardCheckpointer().metadata(
+        tmp_path / "r" / "checkpoints" / "last" / "1" / "state"
+    )
+    tree = getattr(meta, "item_metadata", meta)
+    assert set(tree.keys() if hasattr(tree, "keys") else tree.tree) == {
+        "step",
+        "params",
+        "opt_state",
+    }
+    ck = Checkpointer(tmp_path / "r")
+    back, _ = ck.restore(state)
+    ck.close()
+    assert back.ema is None
+    chex.assert_trees_all_close(leaves(back), leaves(state))

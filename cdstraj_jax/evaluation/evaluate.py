@@ -242,7 +242,8 @@ def flatten(result: dict) -> dict:
 
 
 def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDataset | None = None):
-    """``(cfg, params, step)`` of a training run's best (or last) checkpoint.
+    """``(cfg, params, step)`` of a training run's best (or last) checkpoint; ``params`` are
+    its moving average where the run kept one (``train.ema_decay``).
 
     Args:
         data: the samples the run will be scored on; they are checked against the run's
@@ -265,7 +266,7 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDat
 
         state_target = init_state(cfg, make_optimizer(cfg, 1))
         state, meta = ck.restore(state_target, which=which)
-        return cfg, state.params, int(meta["step"])
+        return cfg, state.eval_params, int(meta["step"])
     finally:
         ck.close()
 

@@ -10,6 +10,7 @@ replaces a good checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -24,6 +25,16 @@ def tree_shapes(tree) -> dict[str, list[int]]:
     """``{"path/to/leaf": shape}`` of a PyTree (for comparing model shapes before restoring)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {jax.tree_util.keystr(p): list(np.shape(x)) for p, x in flat}
+
+
+def _stored(state):
+    """What is written for ``state``: a dataclass state as the dict of its fields that are not
+    None, so that an optional field (``TrainState.ema``) leaves the layout of the checkpoints
+    without it as it was, and they still restore."""
+    if dataclasses.is_dataclass(state) and not isinstance(state, type):
+        values = {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
+        return {k: v for k, v in values.items() if v is not None}
+    return state
 
 
 class Checkpointer:
@@ -55,7 +66,9 @@ class Checkpointer:
 
     @staticmethod
     def _args(state, meta):
-        return ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
+        return ocp.args.Composite(
+            state=ocp.args.StandardSave(_stored(state)), meta=ocp.args.JsonSave(meta)
+        )
 
     def save(self, step: int, state, meta: dict) -> None:
         """Saves ``state`` (arrays only) and ``meta`` as the newest checkpoint at ``step``."""
@@ -135,14 +148,18 @@ class Checkpointer:
                 mgr.directory / str(step),
                 f"checkpoint has parameters the model lacks, e.g. '{extra[0]}'",
             )
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        stored = _stored(target)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, stored)
         restored = mgr.restore(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
             ),
         )
-        return restored["state"], dict(restored["meta"])
+        state = restored["state"]
+        if stored is not target:  # a dataclass state, restored field by field
+            state = dataclasses.replace(target, **state)
+        return state, dict(restored["meta"])
 
     def close(self):
         self.last.close()

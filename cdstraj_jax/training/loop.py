@@ -44,7 +44,9 @@ TRACE_COUNTS = {"train_step": 0}
 
 
 @functools.partial(
-    jax.tree_util.register_dataclass, data_fields=["step", "params", "opt_state"], meta_fields=[]
+    jax.tree_util.register_dataclass,
+    data_fields=["step", "params", "opt_state", "ema"],
+    meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
 class TrainState:
@@ -52,13 +54,43 @@ class TrainState:
 
     Attributes:
         step: ``[]`` int32, optimizer steps taken.
-        params: the model's :class:`~cdstraj_jax.models.cdstraj.Params`.
+        params: the model's :class:`~cdstraj_jax.models.cdstraj.Params`, as the optimizer
+            moves them.
         opt_state: optax state.
+        ema: the exponential moving average of ``params`` (:func:`ema_update`) when
+            ``train.ema_decay`` is set, else None (no leaves, so checkpoints of runs without
+            it keep their layout).
     """
 
     step: jax.Array
     params: model.Params
     opt_state: optax.OptState
+    ema: model.Params | None = None
+
+    @property
+    def eval_params(self) -> model.Params:
+        """The parameters that are validated, kept as the best and evaluated: the average when
+        there is one."""
+        return self.params if self.ema is None else self.ema
+
+
+def ema_decay_at(decay: float, step: jax.Array) -> jax.Array:
+    """The averaging weight of step ``step`` (the count of updates so far, from 0):
+    ``min(decay, (1 + step) / (10 + step))``.
+
+    The warm-up is ``tf.train.ExponentialMovingAverage``'s ``num_updates`` rule (the DDPM
+    code's): with a constant ``decay`` the average of a short run would stay close to the
+    initial parameters (at 0.999 it weighs them ``0.999**1608 ≈ 20 %`` after 1,608 steps).
+    """
+    step = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+
+
+def ema_update(ema: model.Params, params: model.Params, decay: jax.Array) -> model.Params:
+    """``ema ← decay · ema + (1 − decay) · params`` (Polyak averaging, as score_sde keeps its
+    ``params_ema``), with ``optax.incremental_update``."""
+    state = optax.incremental_update(params.state, ema.state, step_size=1.0 - decay)
+    return dataclasses.replace(ema, state=state)
 
 
 def make_optimizer(cfg: Config, total_steps: int) -> optax.GradientTransformation:
@@ -138,8 +170,12 @@ def make_train_step(
         (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        ema = state.ema
+        if ema is not None:
+            ema = ema_update(ema, params, ema_decay_at(cfg.train.ema_decay, state.step))
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
-        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+        new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
+        return new, metrics
 
     if mesh is None:
         return jax.jit(step, donate_argnums=0)
@@ -167,14 +203,28 @@ def init_state(cfg: Config, optimizer: optax.GradientTransformation) -> TrainSta
     init_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1_000_003)
     params = model.init(init_key, cfg)
     return TrainState(
-        step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params)
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        opt_state=optimizer.init(params),
+        ema=_ema_init(cfg, params),
     )
+
+
+def _ema_init(cfg: Config, params: model.Params) -> model.Params | None:
+    decay = cfg.train.ema_decay
+    if decay is None:
+        return None
+    if not 0.0 < decay < 1.0:
+        raise InputError(None, f"train.ema_decay: {decay!r} is not in (0, 1)")
+    # A copy, not the same arrays: the train step donates the state, both fields included.
+    return jax.tree.map(jnp.copy, params)
 
 
 def init_from_run(
     state: TrainState, optimizer: optax.GradientTransformation, workdir: str
 ) -> TrainState:
-    """``state`` with the parameters of ``workdir``'s best checkpoint and a fresh optimizer.
+    """``state`` with the parameters of ``workdir``'s best checkpoint (its average, if it kept
+    one) and a fresh optimizer; this run's average, if it keeps one, starts from them too.
 
     Raises:
         InputError: ``workdir`` is not a run, or its parameters do not fit this model.
@@ -193,7 +243,12 @@ def init_from_run(
             f"train.init_from: its parameters do not fit this model (model config differs: {diff})",
         )
     params = dataclasses.replace(state.params, state=pre.state)
-    return TrainState(step=state.step, params=params, opt_state=optimizer.init(params))
+    return TrainState(
+        step=state.step,
+        params=params,
+        opt_state=optimizer.init(params),
+        ema=_ema_init(state.params.config, params),
+    )
 
 
 def train_batch(ds: SampleDataset, cfg: Config, epoch: int, start_batch: int = 0):
@@ -445,7 +500,7 @@ def train(
                 epoch += 1
                 if epoch % tc.eval_every_epochs == 0 or epoch == epochs:
                     val = evaluate_params(
-                        state.params,
+                        state.eval_params,
                         ds,
                         cfg,
                         "val",
