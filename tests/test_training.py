@@ -336,7 +336,14 @@ def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, sam
     assert (again["status"], again["step"]) == (full["status"], full["step"])
 
 
-EMA_CFG = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, ema_decay=0.9))
+# One MSE epoch: one train step to compile; periodic checkpoints off (the test stops and
+# resumes to get one after each step it checks).
+EMA_CFG = dataclasses.replace(
+    CFG,
+    train=dataclasses.replace(
+        CFG.train, ema_decay=0.9, nll_epochs=0, checkpoint_every_steps=10_000
+    ),
+)
 
 
 def test_ema_decay_warms_up_to_its_cap():
@@ -359,43 +366,37 @@ def test_ema_update_is_the_polyak_average():
         loop.init_state(bad, loop.make_optimizer(bad, 1))
 
 
-def test_train_step_keeps_the_moving_average_of_the_parameters(samples):
-    """Three steps: the state's average is the recursion over the parameters each step made,
-    with the warmed-up decay, and evaluation reads the average."""
-    from cdstraj_jax.data.dataset import SampleDataset
+def test_a_run_keeps_the_moving_average_and_evaluates_it(tmp_path, samples):
+    """A one-epoch run, stopped after steps 1, 2 and 3 and resumed: each checkpoint's average
+    is the recursion over the parameters each step made, with the warmed-up decay; the best
+    checkpoint keeps the average, and ``load_run`` (evaluation) reads it."""
+    from cdstraj_jax.evaluation.evaluate import load_run
 
-    total = 2 * steps_per_epoch_of(samples)  # what train() asks of compiled_steps: reused there
-    opt, mesh, steps = loop.compiled_steps(EMA_CFG, total, tuple(jax.devices()))
-    state = loop.init_state(EMA_CFG, opt)
-    chex.assert_trees_all_close(leaves(state), jax.tree.map(np.asarray, state.ema.state))
-    batches = loop.train_batch(SampleDataset(samples), EMA_CFG, 0)
-    key = jax.random.key(5)
-    expect = jax.tree.map(np.asarray, state.ema.state)
-    for i in range(3):
-        _, batch = next(batches)
-        state, _ = steps["mse"](state, loop._device_batch(batch, mesh), key)
-        d = float(loop.ema_decay_at(0.9, i))
+    run = tmp_path / "ema"
+    opt = loop.make_optimizer(EMA_CFG, 1)
+    fresh = loop.init_state(EMA_CFG, opt)
+    chex.assert_trees_all_close(leaves(fresh), jax.tree.map(np.asarray, fresh.ema.state))
+    expect = jax.tree.map(np.asarray, fresh.ema.state)
+    for k in (1, 2, 3):
+        loop.train(EMA_CFG, run, samples, progress=False, stop_after_steps=k, resume=k > 1)
+        state, _ = restore_last(run, EMA_CFG)
+        assert int(state.step) == k
+        d = float(loop.ema_decay_at(0.9, k - 1))
         expect = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p, expect, leaves(state))
-    ema = jax.tree.map(np.asarray, state.ema.state)
-    chex.assert_trees_all_close(ema, expect, atol=1e-6, rtol=1e-5)
+        ema = jax.tree.map(np.asarray, state.ema.state)
+        chex.assert_trees_all_close(ema, expect, atol=1e-6, rtol=1e-5)
     gap = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), ema, leaves(state))
     assert max(jax.tree.leaves(gap)) > 1e-4  # the average lags the parameters
     assert state.eval_params is state.ema
-
-
-def test_a_run_with_an_average_keeps_and_evaluates_it(tmp_path, samples):
-    from cdstraj_jax.evaluation.evaluate import load_run
-
-    out = loop.train(EMA_CFG, tmp_path / "ema", samples, progress=False)
-    assert out["status"] == "done"
-    ck = Checkpointer(tmp_path / "ema")
-    opt = loop.make_optimizer(EMA_CFG, 1)
+    out = loop.train(EMA_CFG, run, samples, progress=False, resume=True)
+    assert out["status"] == "done" and out["step"] == steps_per_epoch_of(samples)
+    ck = Checkpointer(run)
     best, _ = ck.restore(loop.init_state(EMA_CFG, opt), which="best")
     # A target without the average cannot take this checkpoint: a one-line error.
     with pytest.raises(InputError, match="parameters the model lacks, e.g. '.ema"):
         ck.restore(loop.init_state(CFG, opt), which="best")
     ck.close()
-    _, params, _ = load_run(tmp_path / "ema")
+    _, params, _ = load_run(run)
     chex.assert_trees_all_close(
         jax.tree.map(np.asarray, params.state), jax.tree.map(np.asarray, best.ema.state)
     )

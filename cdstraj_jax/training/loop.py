@@ -199,7 +199,14 @@ def compiled_steps(cfg: Config, total_steps: int, devices: tuple) -> tuple:
 
 
 def init_state(cfg: Config, optimizer: optax.GradientTransformation) -> TrainState:
-    """Fresh parameters (from ``key(train.seed)``) and optimizer state."""
+    """Fresh parameters (from ``key(train.seed)``) and optimizer state.
+
+    Raises:
+        InputError: ``train.ema_decay`` is outside ``(0, 1)`` (before any work).
+    """
+    decay = cfg.train.ema_decay
+    if decay is not None and not 0.0 < decay < 1.0:
+        raise InputError(None, f"train.ema_decay: {decay!r} is not in (0, 1)")
     init_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1_000_003)
     params = model.init(init_key, cfg)
     return TrainState(
@@ -211,11 +218,8 @@ def init_state(cfg: Config, optimizer: optax.GradientTransformation) -> TrainSta
 
 
 def _ema_init(cfg: Config, params: model.Params) -> model.Params | None:
-    decay = cfg.train.ema_decay
-    if decay is None:
+    if cfg.train.ema_decay is None:
         return None
-    if not 0.0 < decay < 1.0:
-        raise InputError(None, f"train.ema_decay: {decay!r} is not in (0, 1)")
     # A copy, not the same arrays: the train step donates the state, both fields included.
     return jax.tree.map(jnp.copy, params)
 
