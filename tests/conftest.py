@@ -15,26 +15,30 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CDSTRAJ_SHARED_DATA", REPO.parent / "shared" / "data"))
 COMMONROAD_NGSIM = SHARED_DATA / "commonroad-ngsim"
 
-# One persistent XLA compilation cache per test session. Many tests train the same tiny config
-# through fresh jitted closures (a new run, a resume, a CLI subprocess), and each used to
-# recompile the same train step (~40 s on 2 cores); the cache is keyed by the compiled
-# program, so only identical programs share an executable. The directory is new for every
-# session and removed at its end, so nothing compiled outlives the code that built it. JAX reads
-# these variables when it is imported, which pytest does only after this file, and the
-# environment carries them into the tests' subprocesses.
-_XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")
-atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+# One persistent XLA compilation cache per test session, shared by its xdist workers. Many
+# tests train the same tiny config through fresh jitted closures (a new run, a resume, a CLI
+# subprocess), and each used to recompile the same train step (~40 s on 2 cores); the cache is
+# keyed by the compiled program, so only identical programs share an executable. The session's
+# first process (xdist's controller, which loads this file before it starts the workers) makes
+# the directory and removes it at its end, so nothing compiled outlives the code that built it;
+# the workers and the tests' subprocesses inherit it through the environment. A size limit turns
+# on JAX's file lock (``filelock``), so one worker never reads an entry another is still
+# writing. JAX reads these variables when it is first imported, by a test module after this file.
+_XLA_CACHE = os.environ.get("CDSTRAJ_TEST_XLA_CACHE")
+if _XLA_CACHE is None:
+    _XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")
+    os.environ["CDSTRAJ_TEST_XLA_CACHE"] = _XLA_CACHE
+    atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 * 2**30)
 # LLVM's optimisation of the generated CPU code is about 40 % of a train step's compile time
 # and none of its meaning: the tests check what programs compute, not how fast, so they compile
-# at level 0 (benchmarks and training keep XLA's default).
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0"
-
-import jax  # noqa: E402  (after the environment it reads)
-
-jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# at level 0 (benchmarks and training keep XLA's default). Workers inherit the flag already
+# set; it is added once.
+_LEVEL0 = "--xla_backend_optimization_level=0"
+if _LEVEL0 not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_LEVEL0}"
 
 
 @pytest.fixture(scope="session")
