@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 
 
@@ -60,20 +59,14 @@ def main(argv=None):
 
     import jax
     import optax
+    from train_step import benchmark_config, bundled_samples
 
-    from cdstraj_jax.config import Config, load_config, override
-    from cdstraj_jax.data.bundled import bundled_tracks_path
-    from cdstraj_jax.data.dataset import SampleDataset
-    from cdstraj_jax.data.pipeline import make_windows
     from cdstraj_jax.models import cdstraj as model
     from cdstraj_jax.training import loop
 
-    cfg = load_config(args.config, args.set) if args.config else override(Config(), args.set)
-    cfg = override(cfg, {"train.batch_size": str(args.batch)})
-    with tempfile.TemporaryDirectory() as tmp:
-        data = override(cfg, ["data.t0_stride=10"]).data
-        make_windows(bundled_tracks_path(), os.path.join(tmp, "s"), data)
-        _, batch = next(loop.train_batch(SampleDataset(os.path.join(tmp, "s")), cfg, 0))
+    cfg = benchmark_config(args.config, args.set, args.batch)
+    with bundled_samples(cfg) as ds:
+        _, batch = next(loop.train_batch(ds, cfg, 0))
     batch = loop._device_batch(batch, None)
     optimizer = loop.make_optimizer(cfg, 1000)
     state = loop.init_state(cfg, optimizer)

@@ -12,6 +12,7 @@ expensive one) and inference samples/s (``predict`` with the config's K units an
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
@@ -28,6 +29,23 @@ from cdstraj_jax.models import cdstraj as model
 from cdstraj_jax.training import loop
 
 
+def benchmark_config(path: str | None, sets: list[str], batch: int) -> Config:
+    """``path``'s config (``None``: ``Config()``, the paper's sizes) with the ``--set``
+    overrides ``sets`` and ``batch`` samples per training step."""
+    cfg = load_config(path, sets) if path else override(Config(), sets)
+    return override(cfg, {"train.batch_size": str(batch)})
+
+
+@contextlib.contextmanager
+def bundled_samples(cfg: Config):
+    """The bundled SUMO tracks windowed with ``cfg``'s data section, a ``t0`` every 10 base
+    frames, as a :class:`SampleDataset` in a temporary directory (removed on exit)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data = override(cfg, ["data.t0_stride=10"]).data
+        make_windows(bundled_tracks_path(), os.path.join(tmp, "s"), data)
+        yield SampleDataset(os.path.join(tmp, "s"))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", help="config file (default: Config(), the paper's sizes)")
@@ -37,13 +55,8 @@ def main():
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
-    cfg = load_config(args.config, args.set) if args.config else override(Config(), args.set)
-    cfg = override(cfg, {"train.batch_size": str(args.batch)})
-    with tempfile.TemporaryDirectory() as tmp:
-        make_windows(
-            bundled_tracks_path(), os.path.join(tmp, "s"), override(cfg, ["data.t0_stride=10"]).data
-        )
-        ds = SampleDataset(os.path.join(tmp, "s"))
+    cfg = benchmark_config(args.config, args.set, args.batch)
+    with bundled_samples(cfg) as ds:
         _, train_batch = next(loop.train_batch(ds, cfg, 0))
         infer_batch = next(ds.batches("train", args.infer_batch, seed=0))
     opt, mesh, steps = loop.compiled_steps(cfg, 1000, tuple(jax.devices()))

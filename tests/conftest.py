@@ -32,10 +32,10 @@ if _XLA_CACHE is None:
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
 os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 * 2**30)
-# LLVM's optimisation of the generated CPU code is about 40 % of a train step's compile time
-# and none of its meaning: the tests check what programs compute, not how fast, so they compile
-# at level 0 (benchmarks and training keep XLA's default). Workers inherit the flag already
-# set; it is added once.
+# LLVM's optimisation of the generated CPU code is about half of a train step's compile time
+# (docs/benchmarks.md) and none of its meaning: the tests check what programs compute, not how
+# fast, so they compile at level 0 (benchmarks and training keep XLA's default). Workers
+# inherit the flag already set; it is added once.
 _LEVEL0 = "--xla_backend_optimization_level=0"
 if _LEVEL0 not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_LEVEL0}"

@@ -417,12 +417,7 @@ def test_checkpoints_without_an_average_keep_their_layout(tmp_path):
     meta = ocp.StandardCheckpointer().metadata(
         tmp_path / "r" / "checkpoints" / "last" / "1" / "state"
     )
-    tree = getattr(meta, "item_metadata", meta)
-    assert set(tree.keys() if hasattr(tree, "keys") else tree.tree) == {
-        "step",
-        "params",
-        "opt_state",
-    }
+    assert set(meta.item_metadata.keys()) == {"step", "params", "opt_state"}
     ck = Checkpointer(tmp_path / "r")
     back, _ = ck.restore(state)
     ck.close()
