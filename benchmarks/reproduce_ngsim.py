@@ -218,9 +218,10 @@ def train_and_score(
         summary, train_s, resume = done["summary"], done["train_s"], done["resumed"]
     else:
         resume = (workdir / "checkpoints").exists()
-        t0 = time.perf_counter()
         summary = train(cfg, str(workdir), str(samples), resume=resume, progress=False)
-        train_s = time.perf_counter() - t0
+        # The loop's time over all of the run's sessions, so a resumed run is not counted
+        # from its resume only.
+        train_s = summary["train_s"]
         if summary["status"] not in ("done", "early_stopped"):
             sys.exit(f"{name}: training {summary['status']}; rerun to resume")
         finished.write_text(

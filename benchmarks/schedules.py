@@ -139,7 +139,6 @@ def finetune(
             "train.early_stopping_patience=null",
         ],
     )
-    t0 = time.perf_counter()
     summary = train(
         cfg,
         str(workdir),
@@ -152,7 +151,7 @@ def finetune(
     done.write_text(
         json.dumps(
             {
-                "train_s": time.perf_counter() - t0,
+                "train_s": summary["train_s"],  # over every session of a resumed run
                 "summary": summary,
                 "base": base,
                 "base_fingerprint": fingerprint,

@@ -371,7 +371,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     def fake_train(cfg, workdir, data, *, resume, progress):
         calls.append(resume)
         (tmp_path / "run" / "checkpoints").mkdir(parents=True)
-        return {"status": "early_stopped", "step": 5}
+        return {"status": "early_stopped", "step": 5, "train_s": 123.0}
 
     evals = []
 
@@ -396,7 +396,9 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     result = tmp_path / "F-s0.json"
     args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
     reproduce_ngsim.train_and_score(*args)
-    assert calls == [False] and json.loads(result.read_text())["summary"]["step"] == 5
+    record = json.loads(result.read_text())
+    # The record's time is the loop's own, which counts every session of a resumed run.
+    assert calls == [False] and record["summary"]["step"] == 5 and record["train_s"] == 123.0
     result.unlink()  # as if the session ended between training and scoring
     reproduce_ngsim.train_and_score(*args)
     assert calls == [False]  # not resumed past its early stop

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import chex
 import jax
@@ -109,10 +110,17 @@ def test_resume_ends_with_the_same_parameters(tmp_path, samples):
     full = loop.train(CFG, tmp_path / "a", samples, progress=False)
     part = loop.train(CFG, tmp_path / "b", samples, progress=False, stop_after_steps=5)
     assert part["status"] == "interrupted" and part["step"] == 5
+    _, at5 = restore_last(tmp_path / "b", CFG)
+    assert at5["step"] == 5 and 0 < at5["train_s"] <= part["train_s"]
+    t0 = time.perf_counter()
     again = loop.train(CFG, tmp_path / "b", samples, progress=False, resume=True)
+    resumed_s = time.perf_counter() - t0
     assert again["step"] == full["step"]
+    # The wall time counts both sessions: the first up to the checkpoint resumed from.
+    assert resumed_s < again["train_s"] <= at5["train_s"] + resumed_s
     a, _ = restore_last(tmp_path / "a", CFG)
-    b, _ = restore_last(tmp_path / "b", CFG)
+    b, b_meta = restore_last(tmp_path / "b", CFG)
+    assert at5["train_s"] < b_meta["train_s"] <= again["train_s"]
     chex.assert_trees_all_close(leaves(a), leaves(b), atol=1e-6, rtol=1e-6)
     # and training moved the parameters at all
     fresh = loop.init_state(CFG, loop.compiled_steps(CFG, 1, tuple(jax.devices()))[0])

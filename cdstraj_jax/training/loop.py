@@ -385,12 +385,16 @@ def train(
             steps have been taken in total — for tests and for splitting a run.
 
     Returns:
-        A summary: ``status`` (``"done"`` or ``"interrupted"``), ``step``, ``best``, paths.
+        A summary: ``status`` (``"done"``, ``"early_stopped"`` or ``"interrupted"``),
+        ``step``, ``best``, the workdir, and ``train_s``: this run's wall time in seconds over
+        all of its sessions (a resumed run adds the time up to its last checkpoint, which is
+        where it resumed from; the work an interruption discards is not counted).
 
     Raises:
         InputError: bad data, config, workdir or checkpoint — before any training work.
         TrainingDiverged: a non-finite loss or gradient (the last good checkpoint is kept).
     """
+    t_start = time.perf_counter()
     workdir = Path(workdir)
     tc = cfg.train
     ds = SampleDataset(data_dir)
@@ -413,12 +417,15 @@ def train(
     prepare_workdir(workdir, cfg, resume=resume)
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
     epoch, start_batch, stale = 0, 0, 0  # stale: validations since the last new best
+    prior_s = 0.0  # wall time of earlier sessions, up to the checkpoint resumed from
     if resume:
         state, meta = ckpt.restore(state)
         epoch, start_batch = int(meta["epoch"]), int(meta["batch"])
         # Early stopping continues where it was, so a resumed run stops where an
         # uninterrupted one would (checkpoints from before it was saved restart at 0).
         stale = int(meta.get("stale", 0))
+        # Checkpoints from before the time was saved count from this session on.
+        prior_s = float(meta.get("train_s", 0.0))
     base_key = jax.random.key(tc.seed)
     # Step keys are fold_in(base_key, step); validation draws from a stream no step reaches.
     val_key = jax.random.fold_in(base_key, np.uint32(2**32 - 1))
@@ -448,6 +455,7 @@ def train(
             "step": step_i,
             "stage": stage_of_epoch(cfg, min(e, epochs - 1)),
             "stale": stale,
+            "train_s": prior_s + time.perf_counter() - t_start,
         }
 
     try:
@@ -539,4 +547,5 @@ def train(
         "total_steps": total_steps,
         "workdir": str(workdir),
         "best": {tc.best_metric: best},
+        "train_s": prior_s + time.perf_counter() - t_start,
     }
