@@ -1,0 +1,69 @@
+"""benchmarks/compile_time.py: each piece of the train step compiled on its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import compile_time  # noqa: E402
+
+# The sizes of tests/test_models.py's TINY, as the script's --set overrides.
+TINY_SETS = [
+    "model.embed_dim=8",
+    "model.encoder_dim=16",
+    "model.num_heads=2",
+    "model.head_dim=8",
+    "model.decoder_dim=16",
+    "model.context_dim=16",
+    "model.context_layers=1",
+    "model.context_heads=2",
+    "model.context_ffn_dim=32",
+    "model.denoiser_hidden=[32, 32]",
+    "model.time_embed_dim=8",
+    "model.omega_dim=16",
+    "model.max_neighbours=8",
+    "diffusion.num_steps=10",
+    "diffusion.max_neighbours=4",
+    "diffusion.train_units=2",
+]
+
+
+def test_hlo_counts_counts_instructions_and_while_loops():
+    def two_loops(x):
+        x = jax.lax.fori_loop(0, 3, lambda i, v: v * 2.0, x)
+        return jax.lax.fori_loop(0, 4, lambda i, v: v + 1.0, x)
+
+    x = jnp.ones(3)
+    n, whiles = compile_time.hlo_counts(jax.jit(two_loops).lower(x).compile())
+    assert whiles == 2 and n > 2
+    n1, whiles1 = compile_time.hlo_counts(jax.jit(lambda v: v + 1.0).lower(x).compile())
+    assert whiles1 == 0 and n1 < n
+
+
+@pytest.mark.slow
+def test_compile_time_reports_the_four_pieces(capsys, monkeypatch):
+    # The script clears the cache variable so that every compile is cold; restore it after.
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    compile_time.main(["--batch", "4", "--json", *[a for s in TINY_SETS for a in ("--set", s)]])
+    out = json.loads(capsys.readouterr().out)
+    pieces = {r["piece"]: r for r in out["pieces"]}
+    assert list(pieces) == ["forward", "gradient", "optimizer", "step"]
+    assert out["batch"] == 4 and out["params"] > 0 and out["param_leaves"] > 10
+    assert all(r["lower_s"] > 0 and r["compile_s"] > 0 for r in pieces.values())
+    # The LSTMs and the diffusion are scans: loops in the forward pass and in its gradient;
+    # the gradient holds the forward pass, and the step holds the gradient and the optimizer.
+    assert pieces["forward"]["while_loops"] >= 1
+    assert pieces["gradient"]["while_loops"] > pieces["forward"]["while_loops"]
+    assert pieces["optimizer"]["while_loops"] == 0
+    assert pieces["gradient"]["hlo_instructions"] > pieces["forward"]["hlo_instructions"]
+    assert pieces["step"]["hlo_instructions"] > pieces["gradient"]["hlo_instructions"]
