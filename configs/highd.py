@@ -1,9 +1,12 @@
 """highD: the paper's second highway data set (``cdstraj convert highd DIR/XX_tracks.csv``).
 
-Same model and training as ``configs/ngsim.py``. highD has 60 recordings of ~17 min at 25 Hz
-(resampled to the 10 Hz base grid): splits are by recording with the hashed 70/10/20 split,
-and a ``t0`` every 0.4 s keeps the sample count near the NGSIM lineage's (the recordings are
-long and dense). highD data must be requested from its authors; it is not available here.
+The paper's model at its default sizes (``ModelConfig()``, with the 3-frame constant-velocity
+base: ``configs/ngsim.py``'s 1-frame base was chosen on the US-101 scenes and is not carried
+over untested) and CS-LSTM's two training stages, at batch 128 with 5 NLL epochs and
+patience 2. highD has 60 recordings of ~17 min at 25 Hz (resampled to the 10 Hz base grid):
+splits are by recording with the hashed 70/10/20 split, and a ``t0`` every 0.4 s keeps the
+sample count near the NGSIM lineage's (the recordings are long and dense). highD data must be
+requested from its authors; it is not available here, so none of these settings is tuned.
 """
 
 from cdstraj_jax.config import Config, DataConfig, TrainConfig
