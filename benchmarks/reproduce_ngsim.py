@@ -14,7 +14,9 @@ For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban
 config, then trains and evaluates, on the test split:
 
 * ``F-s<seed>``: the full model, once per ``--seeds`` (reported as mean ± std);
-* ``A-s0`` … ``E-s0``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`);
+* ``A-s<seed>`` … ``E-s<seed>``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`),
+  once per ``--ablation-seeds`` (default 0); an ablation of several seeds is one row, its
+  mean ± std, paired with the full model's mean at the same seeds;
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
 * ``sumo-pretrain`` + ``sumo-s<seed>`` (``--studies sumo``): the full model pre-trained once on
   the bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
@@ -422,14 +424,14 @@ def load_all_errors(out: Path) -> dict[str, tuple]:
     }
 
 
-def bootstrap_gain(res: dict, errors: dict, a: list[str], b: str) -> dict | None:
+def bootstrap_gain(res: dict, errors: dict, a: list[str], b: str | list[str]) -> dict | None:
     """The paired, vehicle-clustered bootstrap of the mean of runs ``a`` against ``b``.
 
     Args:
         res: the records (:func:`load_results`).
         errors: ``{name: (PointErrors, sample_hz, path)}`` (:func:`load_all_errors`).
         a: the runs averaged on side A (e.g. a model's seeds).
-        b: the reference (e.g. ``cv``).
+        b: the reference (e.g. ``cv``), or the runs averaged on side B (an ablation's seeds).
 
     Returns:
         :func:`cdstraj_jax.evaluation.significance.compare`'s result, or ``None`` when one of
@@ -442,8 +444,9 @@ def bootstrap_gain(res: dict, errors: dict, a: list[str], b: str) -> dict | None
     from cdstraj_jax.errors import InputError
     from cdstraj_jax.evaluation.significance import compare
 
-    names = [*a, b]
-    if not a or any(n not in errors for n in names):
+    bs = [b] if isinstance(b, str) else list(b)
+    names = [*a, *bs]
+    if not a or not bs or any(n not in errors for n in names):
         return None
     for n in names:
         problem = rmse_mismatch(*errors[n][:2], res[n]["test"]["best"]) if n in res else None
@@ -454,9 +457,9 @@ def bootstrap_gain(res: dict, errors: dict, a: list[str], b: str) -> dict | None
     try:
         return compare(
             [errors[n][0] for n in a],
-            errors[b][0],
+            [errors[n][0] for n in bs],
             jax.random.key(BOOTSTRAP["seed"]),
-            sample_hz=errors[b][1],
+            sample_hz=errors[bs[0]][1],
             num_resamples=BOOTSTRAP["num_resamples"],
             level=BOOTSTRAP["level"],
         )
@@ -486,6 +489,56 @@ def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, lis
     recs = [r for n, r in res.items() if n.startswith(prefix) and n[len(prefix) :].isdigit()]
     vals = np.array([key(r) for r in recs])
     return vals.mean(0), vals.std(0), sorted(r["config"]["train"]["seed"] for r in recs)
+
+
+def ablation_rows(
+    res: dict, errors: dict | None, ab: list[str]
+) -> tuple[list[tuple[str, ...]], dict[tuple[str, ...], dict | None]]:
+    """The ablation table's rows, each a tuple of runs (one ablation's seeds, or the full
+    model's at a set of seeds the ablations were run at), and each ablation row's paired
+    bootstrap: the full model at the same seeds against it (``None``: no interval)."""
+    letters = sorted({n[0] for n in ab})
+    groups = [
+        tuple(sorted((n for n in ab if n[0] == m), key=lambda n: int(n[3:]))) for m in letters
+    ]
+    full_sets = []
+    for g in groups:
+        full = tuple(f"F-s{n[3:]}" for n in g)
+        if all(f in res for f in full) and full not in full_sets:
+            full_sets.append(full)
+    if not full_sets and "F-s0" in res:
+        full_sets = [("F-s0",)]
+    full_sets.sort(key=len)
+    paired = {}
+    for g in groups:
+        full = [f"F-s{n[3:]}" for n in g]
+        ok = errors is not None and all(f in res for f in full)
+        paired[g] = bootstrap_gain(res, errors, full, list(g)) if ok else None
+    return groups + full_sets, paired
+
+
+def ablation_row(res: dict, names: tuple[str, ...], boot: dict | None, with_ci: bool) -> str:
+    """One row of the ablation table: the runs' mean (± std over several seeds)."""
+    first = res[names[0]]
+    mc = first["config"]["model"]
+    marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
+    vals = np.array([rmse(res[n]) for n in names])
+    nlls = np.array([res[n]["test"]["best"]["nll"] for n in names])
+    train_s = np.mean([res[n]["train_s"] for n in names])
+    if len(names) > 1:
+        cols = " | ".join(
+            "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}"
+            for a, b in zip(vals.mean(0), vals.std(0), strict=True)
+        )
+        nll = f"{nlls.mean():.2f} ± {nlls.std():.2f}"
+    else:
+        cols, nll = cells(vals[0]), f"{nlls[0]:.2f}"
+    row = f"| {names[0][0]} ({', '.join(names)}) | {marks} | {cols} | {nll} | {train_s:.0f} |"
+    if with_ci:
+        row += "".join(
+            f" {fmt_gain(boot['horizons'][h]) if boot else '–'} |" for h in PAIRED_HORIZONS
+        )
+    return row
 
 
 PER_RUN_KEYS = frozenset({"name", "train.seed", "train.init_from"})
@@ -683,7 +736,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
     for g in gains:
         lines += ["", g]
     lines.append("")
-    ab = [n for n in sorted(res) if n[:1] in "ABCDE" and n[1:3] == "-s"]
+    ab = [n for n in sorted(res) if n[:1] in "ABCDE" and n[1:3] == "-s" and n[3:].isdigit()]
     if ab or any(n.startswith("F-s") for n in res):
         lines += [
             "Ablations (the paper's Table; one seed each unless stated; ✓ = component present):",
@@ -693,33 +746,33 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             + " | 1 s | 2 s | 3 s | 4 s | 5 s | NLL | train (s) |",
             "|---|" + "---|" * (len(COMPONENTS) + 7),
         ]
-        rows = ab + (["F-s0"] if "F-s0" in res else [])
-        paired = {n: bootstrap_gain(res, errors, ["F-s0"], n) for n in ab}
+        rows, paired = ablation_rows(res, errors, ab)
         with_ci = any(v is not None for v in paired.values())
         if with_ci:
             lines[-2] += "".join(f" full model's gain at {h[:-1]} s |" for h in PAIRED_HORIZONS)
             lines[-1] += "---|" * len(PAIRED_HORIZONS)
-        for n in rows:
-            r = res[n]
-            mc = r["config"]["model"]
-            marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
-            nll = r["test"]["best"]["nll"]
-            row = f"| {n[0]} ({n}) | {marks} | {cells(rmse(r))} | {nll:.2f} | {r['train_s']:.0f} |"
-            if with_ci:
-                boot = paired.get(n)
-                row += "".join(
-                    f" {fmt_gain(boot['horizons'][h]) if boot else '–'} |" for h in PAIRED_HORIZONS
-                )
-            lines.append(row)
+        for names in rows:
+            lines.append(ablation_row(res, names, paired.get(names) if with_ci else None, with_ci))
+        multi = any(len(names) > 1 for names in rows)
         if with_ci:
             lines += [
                 "",
-                "The last columns are F-s0's gain over the ablation at "
+                "The last columns are the full model's gain over the ablation at "
                 + " and ".join(h[:-1] for h in PAIRED_HORIZONS)
                 + " s, paired on the same "
-                f"test vehicles, {int(round(100 * BOOTSTRAP['level']))} % interval from "
+                "test vehicles and seeds (the full model at seed k against the ablation at "
+                "seed k), "
+                f"{int(round(100 * BOOTSTRAP['level']))} % interval from "
                 f"{BOOTSTRAP['num_resamples']} resamples of vehicles (positive: the full model "
-                "is better; one seed each, so the seeds' spread is not in it).",
+                "is better). "
+                + (
+                    "A row of several seeds shows their mean ± std, and its gain pairs the "
+                    "mean of the full model's runs at those seeds with the mean of the "
+                    "ablation's, in every resample; a one-seed row's interval does not hold "
+                    "the seeds' spread."
+                    if multi
+                    else "One seed each, so the seeds' spread is not in it."
+                ),
             ]
         lines.append("")
     extra = [n for n in ("nomirror-s0", "sumo-pretrain", "sumo-s0") if n in res]

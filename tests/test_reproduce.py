@@ -126,7 +126,8 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     assert table[1].endswith("| 60 | – | – |")
     header = next(x for x in text.splitlines() if x.startswith("| model | diffusion"))
     assert all(x.count("|") == header.count("|") for x in table)
-    assert "F-s0's gain over the ablation at 4 and 5 s, paired" in text
+    assert "the full model's gain over the ablation at 4 and 5 s, paired" in text
+    assert "One seed each" in text
     # an error file that does not give its record's RMSE is refused, naming the file
     res["A-s0"]["test"]["best"]["rmse_m"]["5s"] *= 1.01
     with pytest.raises(InputError, match=r"A-s0.errors.npz: per-window errors give RMSE .* 5s"):
@@ -136,6 +137,57 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     del errors["F-s0"]
     text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
     assert "5 s +25.0 %." in text and "interval" not in text
+
+
+def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_same_seeds(
+    tmp_path,
+):
+    from cdstraj_jax.evaluation.significance import PointErrors, rmse_by_horizon
+
+    rng = np.random.default_rng(1)
+    n, f = 40, 25
+    base = rng.gamma(2.0, 1.0, (n, f))
+    no_lstm = {k: k != "use_temporal_encoder" for _, k in reproduce_ngsim.COMPONENTS}
+    no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
+    errors, res = {}, {}
+    # F's squared errors are 0.64× and 0.81× the base at seeds 0 and 1 (RMSE 0.8× and 0.9×);
+    # B's are 1.0× at both: the mean over seeds gains 1 − 0.85 = 15 % in every resample.
+    # Paired seed by seed it is 0.85 against 1.0; against F-s0 alone it would be 20 %.
+    for name, scale, seed, model in (
+        ("cv", 1.0, 0, None),
+        ("F-s0", 0.64, 0, None),
+        ("F-s1", 0.81, 1, None),
+        ("F-s2", 0.49, 2, None),  # a seed no ablation has: not in the ablation table
+        ("B-s0", 1.0, 0, no_lstm),
+        ("B-s1", 1.0, 1, no_lstm),
+        ("A-s0", 1.0, 0, no_diffusion),
+    ):
+        e = PointErrors(
+            sq=base * scale,
+            mask=np.ones((n, f), bool),
+            scene=np.array(["s"] * n),
+            agent_id=np.arange(n) % 8,
+            t0=np.arange(n) * 0.1,
+        )
+        r = rmse_by_horizon(e, 5.0)
+        res[name] = fake_record(
+            name, [r[h] for h in reproduce_ngsim.HORIZONS], seed=seed, model=model
+        )
+        errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    rows = {x.split(" | ")[0]: x for x in text.splitlines() if x.startswith("| ") and " (" in x}
+    b_row = rows["| B (B-s0, B-s1)"]
+    assert b_row.endswith("| +15.0 % [+15.0, +15.0] | +15.0 % [+15.0, +15.0] |")
+    assert "| – | ✓ | ✓ | ✓ |" in b_row and "± 0.00" in b_row  # no LSTM; equal seeds
+    assert rows["| A (A-s0)"].endswith("| +20.0 % [+20.0, +20.0] | +20.0 % [+20.0, +20.0] |")
+    # The full model's rows: at seed 0 (A's) and at seeds 0 and 1 (B's), never with seed 2.
+    assert "| F (F-s0) |" in text and "| F (F-s0, F-s1) |" in text and "F-s2)" not in text
+    f01 = rows["| F (F-s0, F-s1)"]
+    cv5 = res["cv"]["test"]["best"]["rmse_m"]["5s"]
+    assert f"{0.85 * cv5:.2f} ± {0.05 * cv5:.2f}" in f01
+    header = next(x for x in text.splitlines() if x.startswith("| model | diffusion"))
+    assert all(x.count("|") == header.count("|") for x in rows.values() if "✓" in x)
+    assert "A row of several seeds shows their mean ± std" in text
 
 
 def test_render_names_every_machine_the_runs_came_from():
