@@ -78,10 +78,14 @@ COMPONENTS = (
     ("maneuver dec.", "use_maneuver_decoder"),
 )
 GROUPS = (
-    ("sumo-s", "**CDSTraj (this code), SUMO pre-trained then fine-tuned**"),
+    ("sumo-s", "CDSTraj (this code), SUMO pre-trained then fine-tuned"),
     ("F-s", "CDSTraj (this code), trained from scratch"),
 )
 """Runs reported as mean ± std over their seeds: (name prefix, row label)."""
+HEADLINE = {"us101": "sumo-s", "urban": "F-s"}
+"""Each data set's headline recipe (its row in bold), chosen on validation by the rules in
+docs/results.md: on US-101 the SUMO pre-training (3-6 % at 5 s over three seeds); on the urban
+scenes training from scratch, since the pre-training failed its rule there."""
 BEGIN, END = "<!-- reproduce_ngsim:begin -->", "<!-- reproduce_ngsim:end -->"
 PAIRED_HORIZONS = ("4s", "5s")
 """Where the ablation table pairs the full model with each ablation: the goal's horizon, and
@@ -686,6 +690,8 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
         lines.append(f"| *{label}* | {cells(np.array(v))} | – | – |")
     gains = []
     for prefix, label in GROUPS:
+        if HEADLINE.get(name) == prefix:
+            label = f"**{label}**"
         names = [n for n in res if n.startswith(prefix) and n[len(prefix) :].isdigit()]
         group = [res[n] for n in names]
         if not group:

@@ -520,6 +520,11 @@ def test_render_reports_sumo_seeds_as_their_own_row():
     assert f"({label}, mean over seeds): 1 s +50.0 %" in text
     # the headline recipe's row comes first
     assert text.index(row) < text.index("| CDSTraj (this code), trained from scratch |")
+    # On the urban scenes the headline is the model trained from scratch (the pre-training
+    # failed its rule there): the same records put that row in bold instead.
+    urban = "\n".join(reproduce_ngsim.render_dataset("urban", res))
+    assert "| **CDSTraj (this code), trained from scratch** | 0.50 |" in urban
+    assert "| CDSTraj (this code), SUMO pre-trained then fine-tuned | 0.50 ± 0.10 |" in urban
     # the pre-training run is not one of the fine-tuning seeds
     assert (
         "| CDSTraj (this code), trained from scratch | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 "
