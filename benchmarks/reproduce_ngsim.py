@@ -489,6 +489,13 @@ def cells(v) -> str:
     return " | ".join("–" if np.isnan(x) else f"{x:.2f}" for x in v)
 
 
+def cells_pm(mean, std) -> str:
+    """Table cells ``mean ± std`` per horizon (``–`` where there is no value)."""
+    return " | ".join(
+        "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}" for a, b in zip(mean, std, strict=True)
+    )
+
+
 def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, list]:
     recs = [r for n, r in res.items() if n.startswith(prefix) and n[len(prefix) :].isdigit()]
     vals = np.array([key(r) for r in recs])
@@ -496,7 +503,7 @@ def seed_stats(res: dict, prefix: str, key) -> tuple[np.ndarray, np.ndarray, lis
 
 
 def ablation_rows(
-    res: dict, errors: dict | None, ab: list[str]
+    res: dict, errors: dict, ab: list[str]
 ) -> tuple[list[tuple[str, ...]], dict[tuple[str, ...], dict | None]]:
     """The ablation table's rows, each a tuple of runs (one ablation's seeds, or the full
     model's at a set of seeds the ablations were run at), and each ablation row's paired
@@ -505,35 +512,28 @@ def ablation_rows(
     groups = [
         tuple(sorted((n for n in ab if n[0] == m), key=lambda n: int(n[3:]))) for m in letters
     ]
-    full_sets = []
+    full_sets, paired = [], {}
     for g in groups:
         full = tuple(f"F-s{n[3:]}" for n in g)
-        if all(f in res for f in full) and full not in full_sets:
+        have = all(f in res for f in full)
+        if have and full not in full_sets:
             full_sets.append(full)
+        paired[g] = bootstrap_gain(res, errors, list(full), list(g)) if have else None
     if not full_sets and "F-s0" in res:
         full_sets = [("F-s0",)]
     full_sets.sort(key=len)
-    paired = {}
-    for g in groups:
-        full = [f"F-s{n[3:]}" for n in g]
-        ok = errors is not None and all(f in res for f in full)
-        paired[g] = bootstrap_gain(res, errors, full, list(g)) if ok else None
     return groups + full_sets, paired
 
 
 def ablation_row(res: dict, names: tuple[str, ...], boot: dict | None, with_ci: bool) -> str:
     """One row of the ablation table: the runs' mean (± std over several seeds)."""
-    first = res[names[0]]
-    mc = first["config"]["model"]
+    mc = res[names[0]]["config"]["model"]
     marks = " | ".join("✓" if mc[k] else "–" for _, k in COMPONENTS)
     vals = np.array([rmse(res[n]) for n in names])
     nlls = np.array([res[n]["test"]["best"]["nll"] for n in names])
     train_s = np.mean([res[n]["train_s"] for n in names])
     if len(names) > 1:
-        cols = " | ".join(
-            "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}"
-            for a, b in zip(vals.mean(0), vals.std(0), strict=True)
-        )
+        cols = cells_pm(vals.mean(0), vals.std(0))
         nll = f"{nlls.mean():.2f} ± {nlls.std():.2f}"
     else:
         cols, nll = cells(vals[0]), f"{nlls[0]:.2f}"
@@ -705,9 +705,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             m, s, seeds = seed_stats(res, prefix, lambda r, w=which: rmse(r, w))
             nll_m, nll_s, _ = seed_stats(res, prefix, lambda r: r["test"]["best"]["nll"])
             if len(seeds) > 1:
-                row = " | ".join(
-                    "–" if np.isnan(a) else f"{a:.2f} ± {b:.2f}" for a, b in zip(m, s, strict=True)
-                )
+                row = cells_pm(m, s)
                 nll = f"{nll_m:.2f} ± {nll_s:.2f}"
             else:
                 row, nll = cells(m), f"{nll_m:.2f}"

@@ -5,36 +5,17 @@ from __future__ import annotations
 import json
 import os
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.conftest import REPO
+from tests.test_reproduce import TINY_MODEL_SETS
+
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import compile_time  # noqa: E402
-
-# The sizes of tests/test_models.py's TINY, as the script's --set overrides.
-TINY_SETS = [
-    "model.embed_dim=8",
-    "model.encoder_dim=16",
-    "model.num_heads=2",
-    "model.head_dim=8",
-    "model.decoder_dim=16",
-    "model.context_dim=16",
-    "model.context_layers=1",
-    "model.context_heads=2",
-    "model.context_ffn_dim=32",
-    "model.denoiser_hidden=[32, 32]",
-    "model.time_embed_dim=8",
-    "model.omega_dim=16",
-    "model.max_neighbours=8",
-    "diffusion.num_steps=10",
-    "diffusion.max_neighbours=4",
-    "diffusion.train_units=2",
-]
 
 
 def test_hlo_counts_counts_instructions_and_while_loops():
@@ -54,7 +35,9 @@ def test_compile_time_reports_the_four_pieces(capsys, monkeypatch):
     # The script clears the cache variable so that every compile is cold; restore it after.
     if "JAX_COMPILATION_CACHE_DIR" in os.environ:
         monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    compile_time.main(["--batch", "4", "--json", *[a for s in TINY_SETS for a in ("--set", s)]])
+    compile_time.main(
+        ["--batch", "4", "--json", *[a for s in TINY_MODEL_SETS for a in ("--set", s)]]
+    )
     out = json.loads(capsys.readouterr().out)
     pieces = {r["piece"]: r for r in out["pieces"]}
     assert list(pieces) == ["forward", "gradient", "optimizer", "step"]

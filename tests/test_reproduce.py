@@ -16,12 +16,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import reproduce_ngsim  # noqa: E402
 import schedules  # noqa: E402
 
-# A tiny model and a sparse windowing: the whole pipeline in about a minute on 2 cores.
-TINY_SETS = [
-    "data.t0_stride=20",
-    "data.eval_t0_stride=10",
-    "train.mse_epochs=1",
-    "train.nll_epochs=1",
+# A tiny model, as the scripts' --set overrides (tests/test_compile_time.py uses it too).
+TINY_MODEL_SETS = [
     "model.embed_dim=8",
     "model.encoder_dim=16",
     "model.num_heads=2",
@@ -36,6 +32,14 @@ TINY_SETS = [
     "diffusion.train_units=2",
     "diffusion.num_units=4",
     "diffusion.sampler_steps=3",
+]
+# With a sparse windowing and one epoch a stage: the whole pipeline in about a minute on 2 cores.
+TINY_SETS = [
+    "data.t0_stride=20",
+    "data.eval_t0_stride=10",
+    "train.mse_epochs=1",
+    "train.nll_epochs=1",
+    *TINY_MODEL_SETS,
     "train.val_num_units=2",
     "train.tensorboard=false",
 ]
@@ -59,6 +63,21 @@ def fake_record(name, rmse, *, seed=0, nll=2.0, model=None):
         "config": {"train": {"seed": seed}, "model": model},
         "test": {"best": result, "last": result},
     }
+
+
+def fake_errors(sq):
+    """Per-window errors with squared errors ``sq`` ``[windows, future]``, every step valid,
+    the windows spread over 8 vehicles of one scene."""
+    from cdstraj_jax.evaluation.significance import PointErrors
+
+    n, f = sq.shape
+    return PointErrors(
+        sq=sq,
+        mask=np.ones((n, f), bool),
+        scene=np.array(["s"] * n),
+        agent_id=np.arange(n) % 8,
+        t0=np.arange(n) * 0.1,
+    )
 
 
 def test_render_reports_seed_mean_std_gain_and_ablations():
@@ -87,11 +106,10 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
 
 def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp_path):
     from cdstraj_jax.errors import InputError
-    from cdstraj_jax.evaluation.significance import PointErrors, rmse_by_horizon
+    from cdstraj_jax.evaluation.significance import rmse_by_horizon
 
     rng = np.random.default_rng(0)
-    n, f = 40, 25
-    cv_sq = rng.gamma(2.0, 1.0, (n, f))
+    cv_sq = rng.gamma(2.0, 1.0, (40, 25))  # 40 windows of 25 steps
     errors, res = {}, {}
     no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
     no_st = {k: k != "use_st_fusion" for _, k in reproduce_ngsim.COMPONENTS}
@@ -103,13 +121,7 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
         ("A-s0", 0.5625 / 0.81, no_diffusion),
         ("D-s0", 0.5, no_st),
     ):
-        e = PointErrors(
-            sq=cv_sq * scale,
-            mask=np.ones((n, f), bool),
-            scene=np.array(["s"] * n),
-            agent_id=np.arange(n) % 8,
-            t0=np.arange(n) * 0.1,
-        )
+        e = fake_errors(cv_sq * scale)
         rmse = rmse_by_horizon(e, 5.0)
         res[name] = fake_record(name, [rmse[h] for h in reproduce_ngsim.HORIZONS], model=model)
         errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
@@ -142,11 +154,10 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
 def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_same_seeds(
     tmp_path,
 ):
-    from cdstraj_jax.evaluation.significance import PointErrors, rmse_by_horizon
+    from cdstraj_jax.evaluation.significance import rmse_by_horizon
 
     rng = np.random.default_rng(1)
-    n, f = 40, 25
-    base = rng.gamma(2.0, 1.0, (n, f))
+    base = rng.gamma(2.0, 1.0, (40, 25))  # 40 windows of 25 steps
     no_lstm = {k: k != "use_temporal_encoder" for _, k in reproduce_ngsim.COMPONENTS}
     no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
     errors, res = {}, {}
@@ -162,13 +173,7 @@ def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_sa
         ("B-s1", 1.0, 1, no_lstm),
         ("A-s0", 1.0, 0, no_diffusion),
     ):
-        e = PointErrors(
-            sq=base * scale,
-            mask=np.ones((n, f), bool),
-            scene=np.array(["s"] * n),
-            agent_id=np.arange(n) % 8,
-            t0=np.arange(n) * 0.1,
-        )
+        e = fake_errors(base * scale)
         r = rmse_by_horizon(e, 5.0)
         res[name] = fake_record(
             name, [r[h] for h in reproduce_ngsim.HORIZONS], seed=seed, model=model

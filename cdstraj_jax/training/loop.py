@@ -448,6 +448,9 @@ def train(
     status, t_last, n_last = "done", time.perf_counter(), int(state.step)
     step_i = int(state.step)
 
+    def train_s():  # this run's wall time so far, over all of its sessions
+        return prior_s + time.perf_counter() - t_start
+
     def meta_at(e, b):
         return {
             "epoch": e,
@@ -455,7 +458,7 @@ def train(
             "step": step_i,
             "stage": stage_of_epoch(cfg, min(e, epochs - 1)),
             "stale": stale,
-            "train_s": prior_s + time.perf_counter() - t_start,
+            "train_s": train_s(),
         }
 
     try:
@@ -547,5 +550,5 @@ def train(
         "total_steps": total_steps,
         "workdir": str(workdir),
         "best": {tc.best_metric: best},
-        "train_s": prior_s + time.perf_counter() - t_start,
+        "train_s": train_s(),
     }
