@@ -2,7 +2,7 @@
 
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
-        [--seeds 0 1 2] [--ablations A B C D E] [--ablation-seeds 0]
+        [--seeds 0 1 2] [--ablations A B C D E G] [--ablation-seeds 0]
         [--studies mirror sumo] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
         [--pretrain-epochs MSE NLL]
         [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
@@ -15,8 +15,9 @@ config, then trains and evaluates, on the test split:
 
 * ``F-s<seed>``: the full model, once per ``--seeds`` (reported as mean ± std);
 * ``A-s<seed>`` … ``E-s<seed>``: the paper's ablations (:data:`cdstraj_jax.config.ABLATIONS`),
-  once per ``--ablation-seeds`` (default 0); an ablation of several seeds is one row, its
-  mean ± std, paired with the full model's mean at the same seeds;
+  and ``G-s<seed>``, which drops both the temporal LSTM and the ST fusion, once per
+  ``--ablation-seeds`` (default 0); an ablation of several seeds is one row, its mean ± std,
+  paired with the full model's mean at the same seeds;
 * ``nomirror-s0`` (``--studies mirror``): the full model without the mirror augmentation;
 * ``sumo-pretrain`` + ``sumo-s<seed>`` (``--studies sumo``): the full model pre-trained once on
   the bundled SUMO highway data (``--pretrain-epochs``, default 1 MSE + 1 NLL epoch over its
@@ -58,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from cdstraj_jax import provenance
+from cdstraj_jax.config import ABLATIONS
 
 REPO = Path(__file__).resolve().parents[1]
 DATASETS = {
@@ -77,6 +79,8 @@ COMPONENTS = (
     ("ST fusion", "use_st_fusion"),
     ("maneuver dec.", "use_maneuver_decoder"),
 )
+ABLATION_LETTERS = "".join(k for k in ABLATIONS if k != "F")
+"""The ablations run by default and reported in the ablation table (A–E, and G)."""
 GROUPS = (
     ("sumo-s", "CDSTraj (this code), SUMO pre-trained then fine-tuned"),
     ("F-s", "CDSTraj (this code), trained from scratch"),
@@ -740,7 +744,9 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
     for g in gains:
         lines += ["", g]
     lines.append("")
-    ab = [n for n in sorted(res) if n[:1] in "ABCDE" and n[1:3] == "-s" and n[3:].isdigit()]
+    ab = [
+        n for n in sorted(res) if n[:1] in ABLATION_LETTERS and n[1:3] == "-s" and n[3:].isdigit()
+    ]
     if ab or any(n.startswith("F-s") for n in res):
         lines += [
             "Ablations (the paper's Table; one seed each unless stated; ✓ = component present):",
@@ -889,7 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/reproduce")
     p.add_argument("--dataset", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--ablations", nargs="*", default=list("ABCDE"))
+    p.add_argument("--ablations", nargs="*", default=list(ABLATION_LETTERS))
     p.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--studies", nargs="*", default=["mirror", "sumo"])
     p.add_argument(

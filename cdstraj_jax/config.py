@@ -280,8 +280,13 @@ ABLATIONS: dict[str, dict[str, bool]] = {
     "D": {"use_st_fusion": False},
     "E": {"use_maneuver_decoder": False},
     "F": {},
+    "G": {"use_temporal_encoder": False, "use_st_fusion": False},
 }
-"""The paper's ablation table: Models A–E each drop one component; F is the full model."""
+"""The paper's ablation table: Models A–E each drop one component; F is the full model.
+
+G is not in the paper: it drops both components that mix the history steps across time (the
+temporal LSTM of B and the ST fusion of D), to test whether either alone does their job.
+"""
 
 
 def ablation(cfg: Config, model: str) -> Config:
