@@ -113,13 +113,16 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     errors, res = {}, {}
     no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
     no_st = {k: k != "use_st_fusion" for _, k in reproduce_ngsim.COMPONENTS}
+    no_time = {k: k not in ("use_st_fusion", "use_temporal_encoder") for k in no_st}
     # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a 25 %
-    # gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A.
+    # gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A, and
+    # G's (no LSTM, no ST fusion) are 1/0.64 of F's, a 20 % gain.
     for name, scale, model in (
         ("cv", 1.0, None),
         ("F-s0", 0.5625, None),
         ("A-s0", 0.5625 / 0.81, no_diffusion),
         ("D-s0", 0.5, no_st),
+        ("G-s0", 0.5625 / 0.64, no_time),
     ):
         e = fake_errors(cv_sq * scale)
         rmse = rmse_by_horizon(e, 5.0)
@@ -136,6 +139,9 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     table = [x for x in text.splitlines() if x.startswith("| A (") or x.startswith("| D (")]
     assert table[0].endswith("| 60 | +10.0 % [+10.0, +10.0] | +10.0 % [+10.0, +10.0] |")
     assert table[1].endswith("| 60 | – | – |")
+    g_row = next(x for x in text.splitlines() if x.startswith("| G (G-s0) |"))
+    assert "| ✓ | – | ✓ | – | ✓ |" in g_row  # the ablation not in the paper: B's and D's switches
+    assert g_row.endswith("| 60 | +20.0 % [+20.0, +20.0] | +20.0 % [+20.0, +20.0] |")
     header = next(x for x in text.splitlines() if x.startswith("| model | diffusion"))
     assert all(x.count("|") == header.count("|") for x in table)
     assert "the full model's gain over the ablation at 4 and 5 s, paired" in text
@@ -606,6 +612,9 @@ def test_every_sumo_seed_shares_one_pretraining_config():
     # the default command fine-tunes seeds 0, 1 and 2 after the pre-training
     default = dict(reproduce_ngsim.experiments(reproduce_ngsim.build_parser().parse_args([])))
     assert [n for n in default if n.startswith("sumo-s")] == ["sumo-s0", "sumo-s1", "sumo-s2"]
+    # and every ablation once, G (both time-mixing parts off) included
+    ablations = {n: o["ablation"] for n, o in default.items() if "ablation" in o}
+    assert ablations == {f"{m}-s0": m for m in "ABCDEG"}
 
 
 def test_render_says_what_the_runs_differ_in_from_todays_config():
