@@ -122,7 +122,11 @@ def commit() -> str:
 
 
 def experiments(args) -> list[tuple[str, dict]]:
-    """``(name, overrides)`` in the order they run (the most informative first)."""
+    """``(name, overrides)`` in the order they run (the most informative first).
+
+    Raises:
+        ValueError: an ``--only`` name that is not a run of these flags.
+    """
     out = [(f"F-s{s}", {"train.seed": s}) for s in args.seeds[:1]]
     for m in args.ablations:
         out += [(f"{m}-s{s}", {"ablation": m, "train.seed": s}) for s in args.ablation_seeds]
@@ -134,6 +138,16 @@ def experiments(args) -> list[tuple[str, dict]]:
             (f"sumo-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain"}) for s in args.sumo_seeds
         ]
     if args.only:
+        # A name the plan lacks used to select nothing, silently: an ablation letter or seed
+        # the flags do not ask for, or a typo.
+        unknown = [n for n in args.only if n not in {name for name, _ in out}]
+        if unknown:
+            raise ValueError(
+                f"--only {' '.join(unknown)}: not a run of this invocation (its runs: "
+                f"{' '.join(name for name, _ in out)}); add the seed to --seeds, "
+                "--ablation-seeds or --sumo-seeds, the letter to --ablations, the study to "
+                "--studies"
+            )
         out = [e for e in out if e[0] in args.only]
     return out
 
@@ -895,7 +909,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/reproduce")
     p.add_argument("--dataset", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--ablations", nargs="*", default=list(ABLATION_LETTERS))
+    p.add_argument(
+        "--ablations", nargs="*", default=list(ABLATION_LETTERS), choices=list(ABLATION_LETTERS)
+    )
     p.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--studies", nargs="*", default=["mirror", "sumo"])
     p.add_argument(
@@ -946,6 +962,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     try:
         markers(args.block)  # a bad name fails (exit status 2) before any training
+        experiments(args)  # so does an --only name that selects nothing
     except ValueError as e:
         p.error(str(e))
     from cdstraj_jax.errors import InputError

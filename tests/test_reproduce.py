@@ -580,6 +580,29 @@ def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys
     assert "\n" not in err
 
 
+@pytest.mark.parametrize(
+    ("argv", "unknown"),
+    [
+        (["--only", "G-s1"], "G-s1"),  # an ablation seed not in --ablation-seeds
+        (["--ablations", "A", "--only", "A-s0", "B-s0"], "B-s0"),  # a letter not asked for
+        (["--only", "sumo-s0", "F-s9"], "sumo-s0 F-s9"),  # no --studies sumo; a typo
+    ],
+)
+def test_an_only_name_that_selects_nothing_is_refused(tmp_path, capsys, argv, unknown):
+    """It used to select nothing, silently, and the invocation "succeeded" without training."""
+    doc = tmp_path / "results.md"
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.main([*argv, "--studies", "mirror", "--write", str(doc)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"--only {unknown}: not a run of this invocation" in err and "A-s0" in err
+    assert not doc.exists()
+    args = reproduce_ngsim.build_parser().parse_args(
+        ["--ablation-seeds", "0", "1", "--only", "G-s1"]
+    )
+    assert [n for n, _ in reproduce_ngsim.experiments(args)] == ["G-s1"]
+
+
 def test_every_sumo_seed_shares_one_pretraining_config():
     """The second fine-tuning seed used to derive a pre-training of its own seed and stop on
     the first one's cached record ("cached run was trained with another config")."""
