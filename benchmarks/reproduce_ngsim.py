@@ -140,11 +140,12 @@ def experiments(args) -> list[tuple[str, dict]]:
     if args.only:
         # A name the plan lacks used to select nothing, silently: an ablation letter or seed
         # the flags do not ask for, or a typo.
-        unknown = [n for n in args.only if n not in {name for name, _ in out}]
+        planned = [name for name, _ in out]
+        unknown = [n for n in args.only if n not in planned]
         if unknown:
             raise ValueError(
                 f"--only {' '.join(unknown)}: not a run of this invocation (its runs: "
-                f"{' '.join(name for name, _ in out)}); add the seed to --seeds, "
+                f"{' '.join(planned)}); add the seed to --seeds, "
                 "--ablation-seeds or --sumo-seeds, the letter to --ablations, the study to "
                 "--studies"
             )

@@ -113,7 +113,9 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     errors, res = {}, {}
     no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
     no_st = {k: k != "use_st_fusion" for _, k in reproduce_ngsim.COMPONENTS}
-    no_time = {k: k not in ("use_st_fusion", "use_temporal_encoder") for k in no_st}
+    no_time = {
+        k: k not in ("use_st_fusion", "use_temporal_encoder") for _, k in reproduce_ngsim.COMPONENTS
+    }
     # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a 25 %
     # gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A, and
     # G's (no LSTM, no ST fusion) are 1/0.64 of F's, a 20 % gain.
