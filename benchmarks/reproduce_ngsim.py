@@ -975,16 +975,21 @@ def main(argv=None):
         sys.exit(2)
 
 
+def invocation_meta(args) -> dict:
+    """What every record of one invocation carries: where, when and with which ``--set``."""
+    return {
+        "commit": commit(),
+        "machine": provenance.machine(),
+        "software": provenance.software(),
+        "date": time.strftime("%Y-%m-%d"),
+        "sets": args.set,
+    }
+
+
 def run(args, argv: list[str]) -> None:
     out = Path(args.out)
     if not args.render_only:
-        meta = {
-            "commit": commit(),
-            "machine": provenance.machine(),
-            "software": provenance.software(),
-            "date": time.strftime("%Y-%m-%d"),
-            "sets": args.set,
-        }
+        meta = invocation_meta(args)
         for name in args.dataset:
             run_dataset(name, args, meta)
     write_doc(Path(args.write), render(out, argv, args.block))

@@ -5,20 +5,36 @@ Usage:
         [--schedules linear cosine sigmoid] [--samplers ddpm:100 ddim:50 ddim:20 ddim:10 ddim:5]
         [--finetune-epochs 1] [--plugin my_schedules.py] [--write docs/results.md]
         [--plot docs/figures/schedules.png]
+    python benchmarks/schedules.py --protocol scratch [--scratch-out runs/sched-train]
+        [--base sumo-s0] [--schedules ...] [--samplers ...] [--set KEY=VALUE ...]
 
-Protocol. The denoiser ``ε_θ(x, δ, C)`` is conditioned on the step index, so a model trained
-under one β schedule cannot simply be sampled under another. Each schedule's model is
-therefore the trained full model (``<out>/runs/<base>``, from
+Protocol ``finetune`` (the default). The denoiser ``ε_θ(x, δ, C)`` is conditioned on the step
+index, so a model trained under one β schedule cannot simply be sampled under another. Each
+schedule's model is therefore the trained full model (``<out>/runs/<base>``, from
 ``benchmarks/reproduce_ngsim.py``) fine-tuned for ``--finetune-epochs`` NLL epochs under that
 schedule (``train.init_from``; the linear schedule gets the same fine-tuning, so every row has
-the same training budget). Each fine-tuned model is then scored with every sampler on the
-test windows that have a true position at 5 s (the only windows RMSE at 5 s counts, which
-keeps DDPM-100 affordable on 2 cores): RMSE at 5 s of the target, minADE/minFDE of the
-diffusion's neighbour futures (K units), and the wall time per 1,000 windows (after one
-compiled warm-up batch). Every model samples with ``x̂_0`` clipped to ``±--clip-x0``
-(``diffusion.clip_x0``, default 5 units = 25 m of residual): the cosine schedule's
-``ᾱ_Γ ≈ 10⁻⁵`` amplifies any error of ``ε̂`` at the noisiest step by ~300×, and unclipped it
-sends units thousands of metres away (``--clip-x0 none`` shows it).
+the same training budget). Each fine-tuned model is then scored with every sampler on the test
+windows that have a true position at 5 s (the only windows RMSE at 5 s counts, which keeps
+DDPM-100 affordable on 2 cores): RMSE at 5 s of the target, minADE/minFDE of the diffusion's
+neighbour futures (K units), and the wall time per 1,000 windows (after one compiled warm-up
+batch). Every model samples with ``x̂_0`` clipped to ``±--clip-x0`` (``diffusion.clip_x0``,
+default 5 units = 25 m of residual): the cosine schedule's ``ᾱ_Γ ≈ 10⁻⁵`` amplifies any error
+of ``ε̂`` at the noisiest step by ~300×, and unclipped it sends units thousands of metres away
+(``--clip-x0 none`` shows it).
+
+Protocol ``scratch``. Each schedule's model is the ``--base`` recipe of
+``benchmarks/reproduce_ngsim.py`` (``sumo-s0``: the SUMO pre-training and the US-101
+fine-tuning at seed 0; ``F-s0``: from scratch) trained under that schedule from its first step,
+``diffusion.schedule`` and ``diffusion.clip_x0`` set for both stages
+(``reproduce_ngsim.py --out <scratch-out>/<schedule> --only <base> --set
+diffusion.schedule=<schedule> --set diffusion.clip_x0=<clip>``, which this script runs, or
+finds cached). No schedule inherits a denoiser trained under another, so no row is
+handicapped by the conversion, and each costs a whole training (about 35 min alone on 2
+cores for ``sumo-s0``). Besides the sampler rows (the best checkpoint on the 5 s windows, as
+above), it reports each model's whole test split at 1–5 s with the config's own sampler, and
+its paired gain over the first schedule's model at 4 and 5 s (vehicle-clustered bootstrap, as
+the results tables). Scored rows are cached in ``<scratch-out>/<base>-clip<clip>.jsonl`` with
+the fingerprint of the run they scored; a row of a run retrained since is scored again.
 
 Adding a schedule or a sampler: register it in a Python file with
 :func:`cdstraj_jax.diffusion.register_beta_schedule` or
@@ -49,6 +65,8 @@ from cdstraj_jax import provenance
 
 REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- schedules:begin -->", "<!-- schedules:end -->"
+SCRATCH_BEGIN, SCRATCH_END = "<!-- schedules_scratch:begin -->", "<!-- schedules_scratch:end -->"
+SCRATCH_DATASET = "us101"
 
 
 class FullFutureSplit:
@@ -272,26 +290,59 @@ def main(argv=None):
         default=5.0,
         help="diffusion.clip_x0 of every fine-tuned model (diffusion units; 'none': exact)",
     )
+    p.add_argument(
+        "--protocol",
+        choices=("finetune", "scratch"),
+        default="finetune",
+        help="finetune: --base fine-tuned under each schedule; scratch: --base's recipe "
+        "trained under each schedule from the start",
+    )
+    p.add_argument(
+        "--scratch-out",
+        default="runs/sched-train",
+        help="--protocol scratch: each schedule's reproduce_ngsim.py --out is <this>/<schedule>",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--protocol scratch: a config override for every schedule's training",
+    )
     p.add_argument("--plugin", action="append", default=[], help="a .py file to import first")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
-    p.add_argument("--plot", default=str(REPO / "docs" / "figures" / "schedules.png"))
+    p.add_argument(
+        "--plot",
+        help="the figure (default docs/figures/schedules.png; --protocol scratch: "
+        "docs/figures/schedules_scratch.png)",
+    )
     args = p.parse_args(argv)
+    if args.plot is None:
+        name = "schedules.png" if args.protocol == "finetune" else "schedules_scratch.png"
+        args.plot = str(REPO / "docs" / "figures" / name)
+    if args.set and args.protocol != "scratch":
+        p.error("--set applies to --protocol scratch only (a fine-tune keeps its base's config)")
     from cdstraj_jax.errors import InputError
 
     try:
-        run(args, argv)
+        (run_scratch if args.protocol == "scratch" else run)(args, argv)
     except InputError as e:  # e.g. a stale fine-tune: one line, exit status 2
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 
 
-def run(args, argv: list[str]) -> None:
-    """The study of :func:`main`'s parsed ``args``: fine-tune, score (both cached), write."""
-    for i, f in enumerate(args.plugin):
+def load_plugins(files: list[str]) -> None:
+    """Imports each ``--plugin`` file (its ``register_*`` calls add schedules and samplers)."""
+    for i, f in enumerate(files):
         spec = importlib.util.spec_from_file_location(f"cdstraj_plugin_{i}", f)
         spec.loader.exec_module(importlib.util.module_from_spec(spec))
     sys.path.insert(0, str(REPO / "benchmarks"))
+
+
+def run(args, argv: list[str]) -> None:
+    """The study of :func:`main`'s parsed ``args``: fine-tune, score (both cached), write."""
+    load_plugins(args.plugin)
     from reproduce_ngsim import commit, write_doc
 
     from cdstraj_jax.data.dataset import SampleDataset
@@ -344,6 +395,235 @@ def run(args, argv: list[str]) -> None:
     if args.plot:
         plot_rows(rows, args.plot)
     write_doc(Path(args.write), render(rows, meta, argv, args.plot))
+    print(f"wrote {args.write}")
+
+
+# --------------------------------------------------------------------------------------------
+# Protocol "scratch": every schedule's model trained under it from its first step.
+# --------------------------------------------------------------------------------------------
+
+
+def train_from_start(root: Path, base: str, schedule: str, clip: float | None, sets) -> Path:
+    """``<root>/<schedule>/us101``: ``reproduce_ngsim.py``'s run ``base`` trained under
+    ``schedule`` from its first step (its pre-training too), or found cached by that script.
+
+    Args:
+        root: ``--scratch-out``; each schedule's ``reproduce_ngsim.py --out`` is a folder of it.
+        base: a run that script plans by default (``sumo-s0``, ``F-s0``, ...).
+        schedule: a registered beta schedule, set as ``diffusion.schedule``.
+        clip: ``diffusion.clip_x0`` of the training and of every sampler.
+        sets: further ``KEY=VALUE`` overrides (before the schedule's, which win).
+
+    Raises:
+        InputError: ``base`` is not a run of that script.
+    """
+    import reproduce_ngsim
+
+    from cdstraj_jax.errors import InputError
+
+    out = root / schedule
+    argv = ["--dataset", SCRATCH_DATASET, "--out", str(out), "--only", base]
+    clip_set = f"diffusion.clip_x0={'null' if clip is None else clip}"
+    for kv in (*sets, f"diffusion.schedule={schedule}", clip_set):
+        argv += ["--set", kv]
+    args = reproduce_ngsim.build_parser().parse_args(argv)
+    try:
+        reproduce_ngsim.experiments(args)
+    except ValueError as e:
+        raise InputError(None, f"--base {base}: {e}") from None
+    reproduce_ngsim.run_dataset(SCRATCH_DATASET, args, reproduce_ngsim.invocation_meta(args))
+    return out / SCRATCH_DATASET
+
+
+def trained_model(out: Path, base: str, schedule: str) -> dict:
+    """What the study needs of one schedule's trained recipe (``out``: its data set folder).
+
+    Returns:
+        ``{"schedule", "workdir", "record", "train_s", "fingerprint"}``; ``train_s`` counts
+        the recipe's pre-training too.
+
+    Raises:
+        InputError: the run was trained under another schedule than its folder names.
+    """
+    from cdstraj_jax.errors import InputError
+
+    workdir = out / "runs" / base
+    config = workdir / "config.json"
+    got = json.loads(config.read_text())["diffusion"]["schedule"]
+    if got != schedule:
+        raise InputError(config, f"diffusion.schedule: {got!r}, but its study folder is {schedule}")
+    record = json.loads((out / f"{base}.json").read_text())
+    train_s = record["train_s"]
+    pre = record.get("overrides", {}).get("pretrain")
+    if pre:
+        train_s += json.loads((out / f"{pre}.json").read_text())["train_s"]
+    return {
+        "schedule": schedule,
+        "workdir": workdir,
+        "record": record,
+        "train_s": train_s,
+        "fingerprint": base_fingerprint(workdir),
+    }
+
+
+def scratch_gains(models: list[dict]) -> dict[str, dict | None]:
+    """Each model's paired gain over the first one (``1 − RMSE/RMSE_first`` at 1–5 s, with
+    the vehicle-clustered bootstrap of the results tables), from the per-window test errors
+    ``reproduce_ngsim.py`` left beside each record; ``None`` where a file is missing."""
+    import reproduce_ngsim
+
+    from cdstraj_jax.evaluation.significance import load_errors
+
+    res, errors = {}, {}
+    for m in models:
+        path = reproduce_ngsim.errors_path(m["workdir"].parents[1] / f"{m['record']['name']}.json")
+        res[m["schedule"]] = m["record"]
+        if path.exists():
+            errors[m["schedule"]] = (*load_errors(path), path)
+    ref = models[0]["schedule"]
+    return {
+        m["schedule"]: reproduce_ngsim.bootstrap_gain(res, errors, [m["schedule"]], ref)
+        for m in models[1:]
+    }
+
+
+def render_scratch(
+    rows: list[dict], models: list[dict], gains: dict, meta: dict, argv, plot
+) -> str:
+    """The generated block of ``--protocol scratch``: the trained models, then the samplers."""
+    import reproduce_ngsim
+
+    ref = models[0]["schedule"]
+    best = models[0]["record"]["test"]["best"]
+    cfg = models[0]["record"]["config"]["diffusion"]
+    lines = [
+        SCRATCH_BEGIN,
+        "",
+        f"Written by `python benchmarks/schedules.py {' '.join(argv)}` (generated). Each "
+        f"schedule's model is the `{meta['base']}` recipe of `benchmarks/reproduce_ngsim.py` "
+        "trained under that schedule from its first step, x̂₀ clipped to "
+        f"±{meta['clip']} diffusion units (`diffusion.clip_x0`) in training and sampling; "
+        f"trained at commit(s) {meta['trained_commits']}, scored at commit `{meta['commit']}`, "
+        f"{meta['machine']}.",
+        "",
+        f"The trained models on the whole test split ({best['samples']} windows), each with "
+        f"its config's sampler ({cfg['sampler']}, {cfg['sampler_steps']} steps, K = "
+        f"{cfg['num_units']}), its best checkpoint on validation; the gain over `{ref}` is "
+        "paired on the same test vehicles (95 % interval from "
+        f"{reproduce_ngsim.BOOTSTRAP['num_resamples']} resamples; positive: better than "
+        f"`{ref}`):",
+        "",
+        "| schedule | 1 s | 2 s | 3 s | 4 s | 5 s | NLL (nats) | best val mean (m) "
+        f"| training (s) | gain over {ref} at 4 s | at 5 s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in models:
+        rec = m["record"]
+        val = next(iter(rec["summary"]["best"].values()), None)
+        g = gains.get(m["schedule"])
+        g4, g5 = (
+            ("–", "–")
+            if g is None
+            else (reproduce_ngsim.fmt_gain(g["horizons"][h]) for h in ("4s", "5s"))
+        )
+        lines.append(
+            f"| {m['schedule']} | {reproduce_ngsim.cells(reproduce_ngsim.rmse(rec))} | "
+            f"{rec['test']['best']['nll']:.2f} | {'–' if val is None else f'{val:.2f}'} | "
+            f"{m['train_s']:.0f} | {g4} | {g5} |"
+        )
+    lines += [
+        "",
+        f"Each sampler on the {meta['windows']} test windows with a true 5 s position:",
+        "",
+        "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
+        "| s / 1000 windows |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['schedule']} | {r['method']} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
+            f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
+        )
+    if plot:
+        path = Path(plot).resolve()
+        docs = REPO / "docs"
+        rel = path.relative_to(docs).as_posix() if path.is_relative_to(docs) else str(path)
+        lines += ["", f"![schedule study, trained from the start]({rel})"]
+    lines += ["", SCRATCH_END]
+    return "\n".join(lines)
+
+
+def run_scratch(args, argv: list[str]) -> None:
+    """``--protocol scratch``: train (cached), score every sampler (cached), write the block.
+
+    Raises:
+        InputError: a bad ``--base``, a run of another schedule, or schedules whose test
+            windows differ.
+    """
+    load_plugins(args.plugin)
+    import reproduce_ngsim
+
+    from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.errors import InputError
+    from cdstraj_jax.evaluation.evaluate import load_run
+
+    root = Path(args.scratch_out)
+    root.mkdir(parents=True, exist_ok=True)
+    cache = root / f"{args.base}-clip{args.clip_x0}.jsonl"
+    done = {}
+    if cache.exists():
+        for line in cache.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["schedule"], r["method"], r["steps"], r["seed"], r["run_fingerprint"])] = r
+    rows, models, windows = [], [], None
+    head = reproduce_ngsim.commit()
+    for sched in args.schedules:
+        out = train_from_start(root, args.base, sched, args.clip_x0, args.set)
+        model = trained_model(out, args.base, sched)
+        models.append(model)
+        samples = SampleDataset(out / "samples")
+        data = FullFutureSplit(samples, "test")
+        if windows is not None and data.num != windows:
+            raise InputError(out / "samples", f"{data.num} test windows at 5 s, {windows} before")
+        windows = data.num
+        run = None  # (cfg, params), restored once per schedule and only if a row is missing
+        for method, steps in args.samplers:
+            k = (sched, method, steps, args.seed, model["fingerprint"])
+            if k not in done:  # a row of a run retrained since has another fingerprint
+                if run is None:
+                    run = load_run(model["workdir"], which="best", data=samples)[:2]
+                r = {
+                    "schedule": sched,
+                    "method": method,
+                    "steps": steps,
+                    "seed": args.seed,
+                    "run_fingerprint": model["fingerprint"],
+                    "commit": head,
+                    "machine": provenance.machine(),
+                }
+                r |= score(*run, data, method, steps, args.seed)
+                with cache.open("a") as f:
+                    f.write(json.dumps(r) + "\n")
+                done[k] = r
+                print(json.dumps(r), flush=True)
+            rows.append(done[k])
+    meta = {
+        "windows": windows,
+        "base": args.base,
+        "clip": args.clip_x0,
+        "commit": ", ".join(sorted({r.get("commit", "unrecorded") for r in rows})),
+        "trained_commits": ", ".join(sorted({f"`{m['record']['commit']}`" for m in models})),
+        "machine": "; ".join(
+            sorted(
+                {r.get("machine", "unrecorded machine") for r in rows}
+                | {m["record"].get("machine", "unrecorded machine") for m in models}
+            )
+        ),
+    }
+    if args.plot:
+        plot_rows(rows, args.plot)
+    text = render_scratch(rows, models, scratch_gains(models), meta, argv, args.plot)
+    reproduce_ngsim.write_doc(Path(args.write), text)
     print(f"wrote {args.write}")
 
 
