@@ -167,6 +167,7 @@ def test_register_beta_schedule():
     ("args", "kwargs", "match"),
     [
         (("nope",), {}, "unknown schedule kind"),
+        ((ValueError("a config"),), {}, r"must be a name \(str\), got ValueError$"),
         (("custom",), {}, "needs betas"),
         (("linear", 0), {}, "positive int"),
         (("linear", 2.5), {}, "positive int"),

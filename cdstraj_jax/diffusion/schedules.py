@@ -256,6 +256,9 @@ def make_schedule(
     Raises:
         InputError: on an unknown kind, bad parameters or inconsistent ``num_steps``.
     """
+    if not isinstance(kind, str):
+        # e.g. a whole config passed for its diffusion.schedule: name the type, not its repr
+        raise InputError(None, f"schedule kind must be a name (str), got {type(kind).__name__}")
     if betas is not None:
         if kind not in ("custom", "linear"):
             raise InputError(None, f"betas= given with kind={kind!r}; use kind='custom'")
