@@ -25,16 +25,16 @@ of ``ε̂`` at the noisiest step by ~300×, and unclipped it sends units thousan
 Protocol ``scratch``. Each schedule's model is the ``--base`` recipe of
 ``benchmarks/reproduce_ngsim.py`` (``sumo-s0``: the SUMO pre-training and the US-101
 fine-tuning at seed 0; ``F-s0``: from scratch) trained under that schedule from its first step,
-``diffusion.schedule`` and ``diffusion.clip_x0`` set for both stages
-(``reproduce_ngsim.py --out <scratch-out>/<schedule> --only <base> --set
-diffusion.schedule=<schedule> --set diffusion.clip_x0=<clip>``, which this script runs, or
-finds cached). No schedule inherits a denoiser trained under another, so no row is
-handicapped by the conversion, and each costs a whole training (about 35 min alone on 2
-cores for ``sumo-s0``). Besides the sampler rows (the best checkpoint on the 5 s windows, as
-above), it reports each model's whole test split at 1–5 s with the config's own sampler, and
-its paired gain over the first schedule's model at 4 and 5 s (vehicle-clustered bootstrap, as
-the results tables). Scored rows are cached in ``<scratch-out>/<base>-clip<clip>.jsonl`` with
-the fingerprint of the run they scored; a row of a run retrained since is scored again.
+``diffusion.schedule`` and ``diffusion.clip_x0`` set for both stages (``reproduce_ngsim.py
+--out <scratch-out>/<schedule> --only <base> --set diffusion.schedule=<schedule> --set
+diffusion.clip_x0=<clip>``, which this script runs, or finds cached). No schedule inherits a
+denoiser trained under another, so no row is handicapped by the conversion, and each costs a
+whole training (for ``sumo-s0``, 62–71 min with three of them sharing 2 cores:
+docs/results.md). Besides the sampler rows (the best checkpoint on the 5 s windows, as above),
+it reports each model's whole test split at 1–5 s with the config's own sampler, and its paired
+gain over the first schedule's model at 4 and 5 s (vehicle-clustered bootstrap, as the results
+tables). Scored rows are cached in ``<scratch-out>/<base>-clip<clip>.jsonl`` with the
+fingerprint of the run they scored; a row of a run retrained since is scored again.
 
 Adding a schedule or a sampler: register it in a Python file with
 :func:`cdstraj_jax.diffusion.register_beta_schedule` or
