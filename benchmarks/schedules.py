@@ -180,11 +180,21 @@ def finetune(
     return workdir
 
 
-def score(cfg, params, data: FullFutureSplit, method: str, steps: int, seed: int) -> dict:
-    """One sampler's metrics and wall time for a fine-tuned model's ``(cfg, params)``."""
+def score(
+    cfg, params, data: FullFutureSplit, method: str, steps: int, seed: int, spacing: str
+) -> dict:
+    """One sampler's metrics and wall time for a model's ``(cfg, params)``, visiting
+    ``steps`` of the schedule's steps with ``spacing`` (``diffusion.timestep_spacing``)."""
+    import dataclasses
+
     import jax
 
     from cdstraj_jax.evaluation.evaluate import evaluate_params
+
+    cfg = dataclasses.replace(
+        cfg, diffusion=dataclasses.replace(cfg.diffusion, timestep_spacing=spacing)
+    )
+    params = dataclasses.replace(params, config=cfg)  # the model samples with its own config
 
     kw = dict(method=method, num_inference_steps=steps, batch_size=cfg.train.eval_batch_size)
     key = jax.random.key(seed)
@@ -219,7 +229,7 @@ def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> s
     ]
     for r in rows:
         lines.append(
-            f"| {r['schedule']} | {r['method']} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
+            f"| {r['schedule']} | {sampler_label(r)} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
             f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
         )
     if plot:
@@ -238,11 +248,16 @@ def plot_rows(rows: list[dict], path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-    for sched in dict.fromkeys(r["schedule"] for r in rows):
-        rs = sorted((r for r in rows if r["schedule"] == sched), key=lambda r: r["s_per_1000"])
+    # one line per schedule and timestep spacing
+    for series in dict.fromkeys((r["schedule"], spacing_of(r)) for r in rows):
+        rs = sorted(
+            (r for r in rows if (r["schedule"], spacing_of(r)) == series),
+            key=lambda r: r["s_per_1000"],
+        )
         x = [r["s_per_1000"] for r in rs]
+        label = series[0] if series[1] == "trailing" else f"{series[0]}, {series[1]}"
         for ax, key in zip(axes, ("rmse_5s_m", "nbr_min_fde_m"), strict=True):
-            ax.plot(x, [r[key] for r in rs], marker="o", label=sched)
+            ax.plot(x, [r[key] for r in rs], marker="o", label=label)
             for r in rs:
                 ax.annotate(f"{r['method']}{r['steps']}", (r["s_per_1000"], r[key]), fontsize=7)
     axes[0].set_ylabel("target RMSE at 5 s (m)")
@@ -259,12 +274,34 @@ def plot_rows(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
-def sampler_spec(spec: str) -> tuple[str, int]:
-    """``"ddim:20"`` -> ``("ddim", 20)``: a ``--samplers`` entry, checked once, at parsing."""
-    method, _, steps = spec.partition(":")
-    if not method or not steps.isdigit() or int(steps) < 1:
-        raise argparse.ArgumentTypeError(f"{spec}: expected name:steps, e.g. ddim:20")
-    return method, int(steps)
+def spacing_of(row: dict) -> str:
+    """A scored row's timestep spacing (rows from before the spacing was recorded: trailing)."""
+    return row.get("spacing", "trailing")
+
+
+def sampler_label(row: dict) -> str:
+    """The table's sampler cell: ``ddim``, or ``ddim, leading`` off the default spacing."""
+    sp = spacing_of(row)
+    return row["method"] if sp == "trailing" else f"{row['method']}, {sp}"
+
+
+def sampler_spec(spec: str) -> tuple[str, int, str]:
+    """``"ddim:20"`` -> ``("ddim", 20, "trailing")``, ``"ddim:10:leading"`` ->
+    ``("ddim", 10, "leading")``: a ``--samplers`` entry, checked once, at parsing."""
+    from cdstraj_jax.diffusion import TIMESTEP_SPACINGS
+
+    parts = spec.split(":")
+    method, steps = parts[0], parts[1] if len(parts) > 1 else ""
+    spacing = parts[2] if len(parts) == 3 else "trailing"
+    if not method or not steps.isdigit() or int(steps) < 1 or len(parts) > 3:
+        raise argparse.ArgumentTypeError(
+            f"{spec}: expected name:steps[:spacing], e.g. ddim:20 or ddim:10:leading"
+        )
+    if spacing not in TIMESTEP_SPACINGS:
+        raise argparse.ArgumentTypeError(
+            f"{spec}: spacing {spacing!r} is not one of {', '.join(TIMESTEP_SPACINGS)}"
+        )
+    return method, int(steps), spacing
 
 
 def main(argv=None):
@@ -279,8 +316,15 @@ def main(argv=None):
         "--samplers",
         nargs="+",
         type=sampler_spec,
-        default=[("ddpm", 100), ("ddim", 50), ("ddim", 20), ("ddim", 10), ("ddim", 5)],
-        help="name:steps entries, e.g. ddpm:100 ddim:5",
+        default=[
+            ("ddpm", 100, "trailing"),
+            ("ddim", 50, "trailing"),
+            ("ddim", 20, "trailing"),
+            ("ddim", 10, "trailing"),
+            ("ddim", 5, "trailing"),
+        ],
+        help="name:steps[:spacing] entries, e.g. ddpm:100 ddim:5 ddim:10:leading (spacing: "
+        "diffusion.timestep_spacing, default trailing)",
     )
     p.add_argument("--finetune-epochs", type=int, default=1)
     p.add_argument("--finetune-lr", type=float, default=3e-4)
@@ -357,7 +401,7 @@ def run(args, argv: list[str]) -> None:
     if cache.exists():
         for line in cache.read_text().splitlines():
             r = json.loads(line)
-            done[(r["schedule"], r["method"], r["steps"], r.get("seed", 0))] = r
+            done[(r["schedule"], r["method"], r["steps"], r.get("seed", 0), spacing_of(r))] = r
     rows = []
     head = commit()
     for sched in args.schedules:
@@ -365,8 +409,8 @@ def run(args, argv: list[str]) -> None:
             out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
         )
         run = None  # (cfg, params), restored once per schedule and only if a row is missing
-        for method, steps in args.samplers:
-            k = (sched, method, steps, args.seed)
+        for method, steps, spacing in args.samplers:
+            k = (sched, method, steps, args.seed, spacing)
             if k not in done:
                 if run is None:
                     run = load_run(workdir, which="last")[:2]
@@ -374,11 +418,12 @@ def run(args, argv: list[str]) -> None:
                     "schedule": sched,
                     "method": method,
                     "steps": steps,
+                    "spacing": spacing,
                     "seed": args.seed,
                     "commit": head,
                     "machine": provenance.machine(),
                 }
-                r |= score(*run, data, method, steps, args.seed)
+                r |= score(*run, data, method, steps, args.seed, spacing)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
                 done[k] = r
@@ -541,7 +586,7 @@ def render_scratch(
     ]
     for r in rows:
         lines.append(
-            f"| {r['schedule']} | {r['method']} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
+            f"| {r['schedule']} | {sampler_label(r)} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
             f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
         )
     if plot:
@@ -574,7 +619,8 @@ def run_scratch(args, argv: list[str]) -> None:
     if cache.exists():
         for line in cache.read_text().splitlines():
             r = json.loads(line)
-            done[(r["schedule"], r["method"], r["steps"], r["seed"], r["run_fingerprint"])] = r
+            k = (r["schedule"], r["method"], r["steps"], r["seed"], spacing_of(r))
+            done[(*k, r["run_fingerprint"])] = r
     rows, models, windows = [], [], None
     head = reproduce_ngsim.commit()
     for sched in args.schedules:
@@ -587,8 +633,8 @@ def run_scratch(args, argv: list[str]) -> None:
             raise InputError(out / "samples", f"{data.num} test windows at 5 s, {windows} before")
         windows = data.num
         run = None  # (cfg, params), restored once per schedule and only if a row is missing
-        for method, steps in args.samplers:
-            k = (sched, method, steps, args.seed, model["fingerprint"])
+        for method, steps, spacing in args.samplers:
+            k = (sched, method, steps, args.seed, spacing, model["fingerprint"])
             if k not in done:  # a row of a run retrained since has another fingerprint
                 if run is None:
                     run = load_run(model["workdir"], which="best", data=samples)[:2]
@@ -596,12 +642,13 @@ def run_scratch(args, argv: list[str]) -> None:
                     "schedule": sched,
                     "method": method,
                     "steps": steps,
+                    "spacing": spacing,
                     "seed": args.seed,
                     "run_fingerprint": model["fingerprint"],
                     "commit": head,
                     "machine": provenance.machine(),
                 }
-                r |= score(*run, data, method, steps, args.seed)
+                r |= score(*run, data, method, steps, args.seed, spacing)
                 with cache.open("a") as f:
                     f.write(json.dumps(r) + "\n")
                 done[k] = r

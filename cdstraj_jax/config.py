@@ -167,6 +167,11 @@ class DiffusionConfig:
         clip_x0: the reverse step's implied ``x̂_0`` is clipped to ``±clip_x0`` (diffusion units,
             i.e. ``scale_m`` metres) at every step (:func:`cdstraj_jax.diffusion.clip_denoised`);
             ``None``: no clip, the exact sampler.
+        timestep_spacing: which ``sampler_steps`` of the ``num_steps`` a strided sampler
+            visits (:func:`cdstraj_jax.diffusion.inference_timesteps`): ``"trailing"`` (first
+            step at ``Γ − 1``), ``"leading"`` (the DDIM paper's: first step at
+            ``(S − 1)⌊Γ/S⌋``) or ``"linspace"``; ``None`` is ``"trailing"``, so that records
+            from before this key still match.
     """
 
     schedule: str = "linear"
@@ -181,6 +186,7 @@ class DiffusionConfig:
     sampler_steps: int | None = 10
     eta: float = 0.0
     clip_x0: float | None = None
+    timestep_spacing: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)

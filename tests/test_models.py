@@ -25,6 +25,8 @@ from cdstraj_jax.config import (
     ablation,
     override,
 )
+from cdstraj_jax.diffusion import TIMESTEP_SPACINGS
+from cdstraj_jax.errors import InputError
 from cdstraj_jax.models import cdstraj as cdstraj_module
 from cdstraj_jax.training import losses
 
@@ -498,3 +500,26 @@ def test_clip_x0_bounds_the_units(tiny_params, batch):
         )[have].max()
         > spread.max()
     )
+
+
+def test_timestep_spacing_reaches_the_sampler(tiny_params, batch):
+    """``diffusion.timestep_spacing`` picks the steps a strided DDIM visits (TINY: 2 of 10;
+    trailing 9, 4; leading 5, 0; linspace 9, 0): ``None`` is trailing, and each spacing gives
+    other units; an unknown one is refused when the model is built."""
+
+    def with_spacing(sp):
+        cfg = dataclasses.replace(
+            TINY, diffusion=dataclasses.replace(TINY.diffusion, timestep_spacing=sp)
+        )
+        return dataclasses.replace(tiny_params, config=cfg)
+
+    key = jax.random.key(0)
+    units = {sp: run(with_spacing(sp), batch, key).nbr_units for sp in (None, *TIMESTEP_SPACINGS)}
+    chex.assert_trees_all_equal(units[None], units["trailing"])
+    for a, b in [("trailing", "leading"), ("trailing", "linspace"), ("leading", "linspace")]:
+        assert np.abs(np.asarray(units[a]) - np.asarray(units[b])).max() > 1e-3, (a, b)
+    bad = dataclasses.replace(
+        TINY, diffusion=dataclasses.replace(TINY.diffusion, timestep_spacing="uniform")
+    )
+    with pytest.raises(InputError, match="diffusion.timestep_spacing 'uniform' is not one of"):
+        models.init(jax.random.key(0), bad)

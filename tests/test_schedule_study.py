@@ -23,7 +23,7 @@ def test_schedule_study_trained_from_the_start(tmp_path, commonroad_ngsim, capsy
     root, doc, png = tmp_path / "sched", tmp_path / "results.md", tmp_path / "scratch.png"
     sets = [a for s in TINY_SETS for a in ("--set", s)]
     argv = ["--protocol", "scratch", "--scratch-out", str(root), "--base", "F-s0"]
-    argv += ["--schedules", "linear", "cosine", "--samplers", "ddim:2", "ddpm:3"]
+    argv += ["--schedules", "linear", "cosine", "--samplers", "ddim:2", "ddpm:3", "ddim:2:leading"]
     argv += ["--write", str(doc), "--plot", str(png), *sets]
     schedules.main(argv)
     for sched in ("linear", "cosine"):
@@ -36,12 +36,16 @@ def test_schedule_study_trained_from_the_start(tmp_path, commonroad_ngsim, capsy
         assert (out / "F-s0.errors.npz").exists()
     cache = root / "F-s0-clip5.0.jsonl"
     rows = [json.loads(x) for x in cache.read_text().splitlines()]
-    assert [(r["schedule"], r["method"], r["steps"]) for r in rows] == [
-        ("linear", "ddim", 2),
-        ("linear", "ddpm", 3),
-        ("cosine", "ddim", 2),
-        ("cosine", "ddpm", 3),
+    assert [(r["schedule"], r["method"], r["steps"], r["spacing"]) for r in rows] == [
+        ("linear", "ddim", 2, "trailing"),
+        ("linear", "ddpm", 3, "trailing"),
+        ("linear", "ddim", 2, "leading"),
+        ("cosine", "ddim", 2, "trailing"),
+        ("cosine", "ddpm", 3, "trailing"),
+        ("cosine", "ddim", 2, "leading"),
     ]
+    # DDIM-2 of 100 visits steps 99, 49 (trailing) or 50, 0 (leading): other units
+    assert rows[2]["nbr_min_fde_m"] != rows[0]["nbr_min_fde_m"]
     assert all(np.isfinite(r["rmse_5s_m"]) and r["nbr_min_fde_m"] < 60.0 for r in rows)
     assert len({r["run_fingerprint"] for r in rows}) == 2  # one per trained model
     text = doc.read_text()
@@ -54,18 +58,20 @@ def test_schedule_study_trained_from_the_start(tmp_path, commonroad_ngsim, capsy
     assert "[" in cells[9] and "[" in cells[10]  # the paired gain over linear, with its interval
     lin = next(x for x in block.splitlines() if x.startswith("| linear | ") and "ddim" not in x)
     assert lin.rstrip().endswith("| – | – |")  # the reference has no gain over itself
-    assert "| cosine | ddpm | 3 |" in block and png.stat().st_size > 1000
+    assert "| cosine | ddpm | 3 |" in block and "| cosine | ddim, leading | 2 |" in block
+    assert png.stat().st_size > 1000
     # A rerun trains and scores nothing; a row whose run was retrained since (here: its
     # fingerprint edited) is scored again, not reused.
     before = {p: p.stat().st_mtime for p in root.rglob("*.json")}
     stale = [json.loads(x) for x in cache.read_text().splitlines()]
-    stale[2]["run_fingerprint"] = "retrained"
+    stale[3]["run_fingerprint"] = "retrained"
     cache.write_text("".join(json.dumps(r) + "\n" for r in stale))
     schedules.main(argv)
     assert {p: p.stat().st_mtime for p in root.rglob("*.json")} == before
     again = [json.loads(x) for x in cache.read_text().splitlines()]
-    assert len(again) == 5 and (again[4]["schedule"], again[4]["method"]) == ("cosine", "ddim")
-    assert again[4]["run_fingerprint"] == rows[2]["run_fingerprint"]
+    assert len(again) == 7 and again[6]["schedule"] == "cosine"
+    assert (again[6]["method"], again[6]["spacing"]) == ("ddim", "trailing")
+    assert again[6]["run_fingerprint"] == rows[3]["run_fingerprint"]
     # A folder whose run was trained under another schedule is refused in one line.
     config = root / "cosine" / "us101" / "runs" / "F-s0" / "config.json"
     cfg = json.loads(config.read_text())
@@ -89,3 +95,25 @@ def test_schedule_study_from_the_start_refuses_a_base_it_cannot_train(tmp_path, 
     with pytest.raises(SystemExit) as e:  # --set is the scratch protocol's
         schedules.main(["--out", str(tmp_path), "--set", "train.seed=1"])
     assert e.value.code == 2 and "--set applies to --protocol scratch" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("spec", "want"),
+    [
+        ("ddim:20", ("ddim", 20, "trailing")),
+        ("ddim:10:leading", ("ddim", 10, "leading")),
+        ("ddpm:100:linspace", ("ddpm", 100, "linspace")),
+    ],
+)
+def test_a_sampler_entry_is_name_steps_and_an_optional_spacing(spec, want):
+    assert schedules.sampler_spec(spec) == want
+
+
+@pytest.mark.parametrize(
+    "spec", ["ddim", "ddim:x", ":3", "ddim:0", "ddim:10:uniform", "ddim:10:leading:x"]
+)
+def test_a_bad_sampler_entry_is_refused_at_parsing(spec, capsys):
+    with pytest.raises(SystemExit) as e:
+        schedules.main(["--samplers", spec])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"argument --samplers: {spec}: " in err

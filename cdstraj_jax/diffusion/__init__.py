@@ -14,6 +14,7 @@ from cdstraj_jax.diffusion.process import (
 )
 from cdstraj_jax.diffusion.sampling import (
     SAMPLERS,
+    TIMESTEP_SPACINGS,
     Sampler,
     affine_update,
     ddim_sampler,
@@ -48,6 +49,7 @@ __all__ = [
     "eps_loss",
     "extract",
     "inference_timesteps",
+    "TIMESTEP_SPACINGS",
     "linear_betas",
     "make_schedule",
     "posterior",

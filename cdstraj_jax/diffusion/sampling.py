@@ -42,6 +42,7 @@ __all__ = [
     "ddim_sampler",
     "ddpm_sampler",
     "inference_timesteps",
+    "TIMESTEP_SPACINGS",
     "register_sampler",
     "sample",
     "standard_normal",
@@ -92,7 +93,8 @@ def register_sampler(name: str, factory: SamplerFactory, *, overwrite: bool = Fa
 # Timesteps.
 # --------------------------------------------------------------------------------------------
 
-_SPACINGS = ("trailing", "leading", "linspace")
+TIMESTEP_SPACINGS = ("trailing", "leading", "linspace")
+"""The ``timestep_spacing`` values of :func:`inference_timesteps`."""
 
 
 def inference_timesteps(
@@ -129,7 +131,7 @@ def inference_timesteps(
     elif spacing == "linspace":
         t = np.floor(np.linspace(n - 1, 0, s) + 0.5).astype(np.int64)
     else:
-        raise InputError(None, f"unknown timestep spacing {spacing!r}; known: {_SPACINGS}")
+        raise InputError(None, f"unknown timestep spacing {spacing!r}; known: {TIMESTEP_SPACINGS}")
     assert np.all(np.diff(t) < 0) and t[0] <= n - 1 and t[-1] >= 0, t
     prev = np.concatenate([t[1:], [-1]])
     return t.astype(np.int32), prev.astype(np.int32)

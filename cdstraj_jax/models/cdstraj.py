@@ -339,6 +339,7 @@ class CDSTraj(nnx.Module):
                 context=p,
                 method=method,
                 num_inference_steps=num_inference_steps,
+                timestep_spacing=dc.timestep_spacing or "trailing",
                 eta=eta,
             )
 
@@ -453,6 +454,12 @@ def _check(config: Config) -> None:
         if dc.sampler not in diffusion.SAMPLERS:
             raise InputError(
                 None, f"diffusion.sampler {dc.sampler!r} is not one of {sorted(diffusion.SAMPLERS)}"
+            )
+        if dc.timestep_spacing not in (None, *diffusion.TIMESTEP_SPACINGS):
+            raise InputError(
+                None,
+                f"diffusion.timestep_spacing {dc.timestep_spacing!r} is not one of "
+                f"{list(diffusion.TIMESTEP_SPACINGS)} (or null: trailing)",
             )
         if dc.train_units < 2 or dc.num_units < 1:
             raise InputError(
