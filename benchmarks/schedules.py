@@ -18,9 +18,9 @@ windows that have a true position at 5 s (the only windows RMSE at 5 s counts, w
 DDPM-100 affordable on 2 cores): RMSE at 5 s of the target, minADE/minFDE of the diffusion's
 neighbour futures (K units), and the wall time per 1,000 windows (after one compiled warm-up
 batch). Every model samples with ``x̂_0`` clipped to ``±--clip-x0`` (``diffusion.clip_x0``,
-default 5 units = 25 m of residual): the cosine schedule's ``ᾱ_Γ ≈ 10⁻⁵`` amplifies any error
-of ``ε̂`` at the noisiest step by ~300×, and unclipped it sends units thousands of metres away
-(``--clip-x0 none`` shows it).
+default 5 units = 25 m of residual): the cosine schedule's ``ᾱ_Γ ≈ 2.4·10⁻⁷`` amplifies any
+error of ``ε̂`` at the noisiest step by ~2,000×, and unclipped it sends units thousands of
+metres away (``--clip-x0 none`` shows it).
 
 Protocol ``scratch``. Each schedule's model is the ``--base`` recipe of
 ``benchmarks/reproduce_ngsim.py`` (``sumo-s0``: the SUMO pre-training and the US-101
@@ -67,6 +67,8 @@ REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- schedules:begin -->", "<!-- schedules:end -->"
 SCRATCH_BEGIN, SCRATCH_END = "<!-- schedules_scratch:begin -->", "<!-- schedules_scratch:end -->"
 SCRATCH_DATASET = "us101"
+DDIM_STEPS = (50, 20, 10, 5)
+"""The DDIM step counts of the default ``--samplers``."""
 
 
 class FullFutureSplit:
@@ -248,7 +250,9 @@ def plot_rows(rows: list[dict], path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-    # one line per schedule and timestep spacing
+    # one line per schedule and timestep spacing: a colour per schedule, a dash per spacing
+    colours = {s: f"C{i}" for i, s in enumerate(dict.fromkeys(r["schedule"] for r in rows))}
+    dashes = {"trailing": "-", "leading": "--", "linspace": ":"}
     for series in dict.fromkeys((r["schedule"], spacing_of(r)) for r in rows):
         rs = sorted(
             (r for r in rows if (r["schedule"], spacing_of(r)) == series),
@@ -256,8 +260,9 @@ def plot_rows(rows: list[dict], path: str) -> None:
         )
         x = [r["s_per_1000"] for r in rs]
         label = series[0] if series[1] == "trailing" else f"{series[0]}, {series[1]}"
+        style = dict(color=colours[series[0]], linestyle=dashes.get(series[1], "-."))
         for ax, key in zip(axes, ("rmse_5s_m", "nbr_min_fde_m"), strict=True):
-            ax.plot(x, [r[key] for r in rs], marker="o", label=label)
+            ax.plot(x, [r[key] for r in rs], marker="o", label=label, **style)
             for r in rs:
                 ax.annotate(f"{r['method']}{r['steps']}", (r["s_per_1000"], r[key]), fontsize=7)
     axes[0].set_ylabel("target RMSE at 5 s (m)")
@@ -316,15 +321,9 @@ def main(argv=None):
         "--samplers",
         nargs="+",
         type=sampler_spec,
-        default=[
-            ("ddpm", 100, "trailing"),
-            ("ddim", 50, "trailing"),
-            ("ddim", 20, "trailing"),
-            ("ddim", 10, "trailing"),
-            ("ddim", 5, "trailing"),
-        ],
         help="name:steps[:spacing] entries, e.g. ddpm:100 ddim:5 ddim:10:leading (spacing: "
-        "diffusion.timestep_spacing, default trailing)",
+        "diffusion.timestep_spacing, default trailing). Default: ddpm:100 and ddim:50/20/10/5; "
+        "--protocol scratch adds ddim:50/20/10/5:leading",
     )
     p.add_argument("--finetune-epochs", type=int, default=1)
     p.add_argument("--finetune-lr", type=float, default=3e-4)
@@ -362,6 +361,10 @@ def main(argv=None):
         "docs/figures/schedules_scratch.png)",
     )
     args = p.parse_args(argv)
+    if args.samplers is None:
+        args.samplers = [("ddpm", 100, "trailing")] + [("ddim", n, "trailing") for n in DDIM_STEPS]
+        if args.protocol == "scratch":
+            args.samplers += [("ddim", n, "leading") for n in DDIM_STEPS]
     if args.plot is None:
         name = "schedules.png" if args.protocol == "finetune" else "schedules_scratch.png"
         args.plot = str(REPO / "docs" / "figures" / name)
