@@ -52,6 +52,7 @@ the study is refused (exit status 2) rather than mixing models.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import importlib.util
 import json
@@ -214,6 +215,31 @@ def score(
     }
 
 
+def sampler_table(rows: list[dict]) -> list[str]:
+    """The table of scored sampler rows, one line per row (both protocols)."""
+    lines = [
+        "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
+        "| s / 1000 windows |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['schedule']} | {sampler_label(r)} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
+            f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
+        )
+    return lines
+
+
+def figure_link(plot: str | None, alt: str) -> list[str]:
+    """The Markdown image of ``plot``, relative to ``docs/`` where it lies there."""
+    if not plot:
+        return []
+    path = Path(plot).resolve()
+    docs = REPO / "docs"
+    rel = path.relative_to(docs).as_posix() if path.is_relative_to(docs) else str(path)
+    return ["", f"![{alt}]({rel})"]
+
+
 def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> str:
     lines = [
         BEGIN,
@@ -225,21 +251,11 @@ def render(rows: list[dict], meta: dict, argv: list[str], plot: str | None) -> s
         f"under it, x̂₀ clipped to ±{meta['clip']} diffusion units (`diffusion.clip_x0`); "
         f"scored at commit `{meta['commit']}`, {meta['machine']}.",
         "",
-        "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
-        "| s / 1000 windows |",
-        "|---|---|---|---|---|---|---|",
+        *sampler_table(rows),
+        *figure_link(plot, "schedule study"),
+        "",
+        END,
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['schedule']} | {sampler_label(r)} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
-            f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
-        )
-    if plot:
-        path = Path(plot).resolve()
-        docs = REPO / "docs"
-        rel = path.relative_to(docs).as_posix() if path.is_relative_to(docs) else str(path)
-        lines += ["", f"![schedule study]({rel})"]
-    lines += ["", END]
     return "\n".join(lines)
 
 
@@ -379,6 +395,65 @@ def main(argv=None):
         sys.exit(2)
 
 
+def row_key(r: dict) -> tuple:
+    """What identifies a scored row: its schedule, sampler, seed, spacing and (scratch
+    protocol) the fingerprint of the run it scored; rows from before a field: its default."""
+    return (
+        r["schedule"],
+        r["method"],
+        r["steps"],
+        r.get("seed", 0),
+        spacing_of(r),
+        r.get("run_fingerprint"),
+    )
+
+
+def load_rows(cache: Path) -> dict[tuple, dict]:
+    """The scored rows of a study's ``.jsonl`` cache, by :func:`row_key`."""
+    if not cache.exists():
+        return {}
+    rows = (json.loads(line) for line in cache.read_text().splitlines())
+    return {row_key(r): r for r in rows}
+
+
+def score_rows(
+    cache: Path, done: dict, sched: str, args, data: FullFutureSplit, load, tag: dict, head: str
+) -> list[dict]:
+    """Every ``args.samplers`` row of one schedule's model, scored once and cached.
+
+    Args:
+        cache: the study's ``.jsonl`` file (a new row is appended when it is scored).
+        done: :func:`load_rows` of it, updated in place.
+        data: the windows to score.
+        load: ``() -> (cfg, params, ...)`` (``load_run``), called once, and only if a row is
+            missing.
+        tag: further fields of every row (``run_fingerprint`` for the scratch protocol).
+        head: the commit the new rows are scored at.
+    """
+    run, rows = None, []
+    for method, steps, spacing in args.samplers:
+        r = {
+            "schedule": sched,
+            "method": method,
+            "steps": steps,
+            "spacing": spacing,
+            "seed": args.seed,
+            **tag,
+        }
+        k = row_key(r)
+        if k not in done:  # a row of a run retrained since has another fingerprint
+            if run is None:
+                run = load()[:2]
+            r |= {"commit": head, "machine": provenance.machine()}
+            r |= score(*run, data, method, steps, args.seed, spacing)
+            with cache.open("a") as f:
+                f.write(json.dumps(r) + "\n")
+            done[k] = r
+            print(json.dumps(r), flush=True)
+        rows.append(done[k])
+    return rows
+
+
 def load_plugins(files: list[str]) -> None:
     """Imports each ``--plugin`` file (its ``register_*`` calls add schedules and samplers)."""
     for i, f in enumerate(files):
@@ -400,38 +475,15 @@ def run(args, argv: list[str]) -> None:
     study = study_dir(out, args.base, args.finetune_epochs, args.finetune_lr, args.clip_x0)
     study.mkdir(parents=True, exist_ok=True)
     cache = study / "results.jsonl"
-    done = {}
-    if cache.exists():
-        for line in cache.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["schedule"], r["method"], r["steps"], r.get("seed", 0), spacing_of(r))] = r
+    done = load_rows(cache)
     rows = []
     head = commit()
     for sched in args.schedules:
         workdir = finetune(
             out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
         )
-        run = None  # (cfg, params), restored once per schedule and only if a row is missing
-        for method, steps, spacing in args.samplers:
-            k = (sched, method, steps, args.seed, spacing)
-            if k not in done:
-                if run is None:
-                    run = load_run(workdir, which="last")[:2]
-                r = {
-                    "schedule": sched,
-                    "method": method,
-                    "steps": steps,
-                    "spacing": spacing,
-                    "seed": args.seed,
-                    "commit": head,
-                    "machine": provenance.machine(),
-                }
-                r |= score(*run, data, method, steps, args.seed, spacing)
-                with cache.open("a") as f:
-                    f.write(json.dumps(r) + "\n")
-                done[k] = r
-                print(json.dumps(r), flush=True)
-            rows.append(done[k])
+        load = functools.partial(load_run, workdir, which="last")
+        rows += score_rows(cache, done, sched, args, data, load, {}, head)
     meta = {
         "windows": data.num,
         "base": args.base,
@@ -583,21 +635,11 @@ def render_scratch(
         "",
         f"Each sampler on the {meta['windows']} test windows with a true 5 s position:",
         "",
-        "| schedule | sampler | steps | RMSE 5 s (m) | nbr minADE (m) | nbr minFDE (m) "
-        "| s / 1000 windows |",
-        "|---|---|---|---|---|---|---|",
+        *sampler_table(rows),
+        *figure_link(plot, "schedule study, trained from the start"),
+        "",
+        SCRATCH_END,
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['schedule']} | {sampler_label(r)} | {r['steps']} | {r['rmse_5s_m']:.2f} | "
-            f"{r['nbr_min_ade_m']:.2f} | {r['nbr_min_fde_m']:.2f} | {r['s_per_1000']:.1f} |"
-        )
-    if plot:
-        path = Path(plot).resolve()
-        docs = REPO / "docs"
-        rel = path.relative_to(docs).as_posix() if path.is_relative_to(docs) else str(path)
-        lines += ["", f"![schedule study, trained from the start]({rel})"]
-    lines += ["", SCRATCH_END]
     return "\n".join(lines)
 
 
@@ -618,12 +660,7 @@ def run_scratch(args, argv: list[str]) -> None:
     root = Path(args.scratch_out)
     root.mkdir(parents=True, exist_ok=True)
     cache = root / f"{args.base}-clip{args.clip_x0}.jsonl"
-    done = {}
-    if cache.exists():
-        for line in cache.read_text().splitlines():
-            r = json.loads(line)
-            k = (r["schedule"], r["method"], r["steps"], r["seed"], spacing_of(r))
-            done[(*k, r["run_fingerprint"])] = r
+    done = load_rows(cache)
     rows, models, windows = [], [], None
     head = reproduce_ngsim.commit()
     for sched in args.schedules:
@@ -635,28 +672,9 @@ def run_scratch(args, argv: list[str]) -> None:
         if windows is not None and data.num != windows:
             raise InputError(out / "samples", f"{data.num} test windows at 5 s, {windows} before")
         windows = data.num
-        run = None  # (cfg, params), restored once per schedule and only if a row is missing
-        for method, steps, spacing in args.samplers:
-            k = (sched, method, steps, args.seed, spacing, model["fingerprint"])
-            if k not in done:  # a row of a run retrained since has another fingerprint
-                if run is None:
-                    run = load_run(model["workdir"], which="best", data=samples)[:2]
-                r = {
-                    "schedule": sched,
-                    "method": method,
-                    "steps": steps,
-                    "spacing": spacing,
-                    "seed": args.seed,
-                    "run_fingerprint": model["fingerprint"],
-                    "commit": head,
-                    "machine": provenance.machine(),
-                }
-                r |= score(*run, data, method, steps, args.seed, spacing)
-                with cache.open("a") as f:
-                    f.write(json.dumps(r) + "\n")
-                done[k] = r
-                print(json.dumps(r), flush=True)
-            rows.append(done[k])
+        load = functools.partial(load_run, model["workdir"], which="best", data=samples)
+        tag = {"run_fingerprint": model["fingerprint"]}
+        rows += score_rows(cache, done, sched, args, data, load, tag, head)
     meta = {
         "windows": windows,
         "base": args.base,
