@@ -166,7 +166,9 @@ def run_config(base, overrides: dict):
 
 def pretrain_config(base, args):
     """The SUMO pre-training's config, shared by every ``--sumo-seeds`` fine-tuning: ``base``
-    with ``--pretrain-epochs``, no early stopping, and ``--pretrain-seed``.
+    with ``--pretrain-epochs``, no early stopping, and ``--pretrain-seed``. It starts from its
+    seed, so ``train.init_from_checkpoint`` (which of its checkpoints the fine-tunings take,
+    a ``--set`` for them) is reset: it must not make the cached pre-training another config.
 
     It must not depend on which fine-tuning asks for it: derived from each fine-tuning's own
     config (as before), it took that run's seed, so the second seed found the first one's
@@ -183,6 +185,7 @@ def pretrain_config(base, args):
             "train.early_stopping_patience=null",
             f"train.mse_epochs={mse_e}",
             f"train.nll_epochs={nll_e}",
+            "train.init_from_checkpoint=null",
         ],
     )
     return dataclasses.replace(cfg, name=f"{base.name}-sumo-pretrain")

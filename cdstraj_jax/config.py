@@ -230,6 +230,10 @@ class TrainConfig:
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
             count start fresh. ``None``: parameters from ``seed``.
+        init_from_checkpoint: which checkpoint of ``init_from`` starts this run: ``"best"``
+            (the one its validation picked; ``None`` means the same, so records from before
+            this key match) or ``"last"`` (its final parameters: a pre-training whose
+            validation picked an MSE-stage checkpoint still hands on a trained σ).
         ema_decay: keep an exponential moving average of the parameters with this decay
             (warmed up as ``min(decay, (1 + step) / (10 + step))``, the DDPM code's rule) and
             validate, keep as best and evaluate the average instead of the raw parameters, as
@@ -265,6 +269,7 @@ class TrainConfig:
     early_stopping_per_stage: bool = True
     tensorboard: bool = True
     init_from: str | None = None
+    init_from_checkpoint: str | None = None
     ema_decay: float | None = None
 
 

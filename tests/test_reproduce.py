@@ -608,7 +608,7 @@ def test_an_only_name_that_selects_nothing_is_refused(tmp_path, capsys, argv, un
 def test_every_sumo_seed_shares_one_pretraining_config():
     """The second fine-tuning seed used to derive a pre-training of its own seed and stop on
     the first one's cached record ("cached run was trained with another config")."""
-    from cdstraj_jax.config import load_config, to_dict
+    from cdstraj_jax.config import load_config, override, to_dict
 
     args = reproduce_ngsim.build_parser().parse_args(
         ["--studies", "sumo", "--sumo-seeds", "1", "2"]
@@ -634,6 +634,12 @@ def test_every_sumo_seed_shares_one_pretraining_config():
         assert to_dict(reproduce_ngsim.pretrain_config(base, other)) == pre
     seed0 = reproduce_ngsim.build_parser().parse_args(["--pretrain-seed", "0"])
     assert reproduce_ngsim.pretrain_config(base, seed0).train.seed == 0
+    # Which checkpoint the fine-tunings take from it is theirs: `--set
+    # train.init_from_checkpoint=last` reaches every run's config but not the pre-training's,
+    # so its cached record still matches.
+    last = override(base, ["train.init_from_checkpoint=last"])
+    assert to_dict(reproduce_ngsim.pretrain_config(last, args)) == pre
+    assert reproduce_ngsim.run_config(last, runs["sumo-s1"]).train.init_from_checkpoint == "last"
     # the default command fine-tunes seeds 0, 1 and 2 after the pre-training
     default = dict(reproduce_ngsim.experiments(reproduce_ngsim.build_parser().parse_args([])))
     assert [n for n in default if n.startswith("sumo-s")] == ["sumo-s0", "sumo-s1", "sumo-s2"]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.cli import main
-from cdstraj_jax.config import DataConfig, TrainConfig
+from cdstraj_jax.config import DataConfig, TrainConfig, override
 from cdstraj_jax.data.dataset import write_samples
 from cdstraj_jax.data.schema import concat_tracks
 from cdstraj_jax.errors import InputError, TrainingDiverged
@@ -324,6 +324,34 @@ def test_early_stopping_patience_counts_within_a_stage(
     assert summary["stopped_early"] is (not per_stage)
     assert (summary["best"]["epoch"], summary["best"]["stage"]) == (1, "mse")
     assert [e["stage"] for e in summary["epochs"]] == ["mse", "mse", "nll", "nll"][:epochs_run]
+
+
+def test_init_from_checkpoint_picks_the_best_or_the_last(tmp_path, samples, monkeypatch):
+    # Validation picks the MSE-stage checkpoint of epoch 1, so best and last differ, as in a
+    # pre-training whose NLL epochs never beat its MSE ones.
+    cfg, _ = scripted_validation(monkeypatch, per_stage=True)
+    pre = tmp_path / "pre"
+    out = loop.train(cfg, pre, samples, progress=False)
+    assert out["best"]["val_rmse_mean_m"] == 1.0 and out["status"] == "done"
+    opt = loop.compiled_steps(cfg, 1, tuple(jax.devices()))[0]
+    ck = Checkpointer(pre)
+    best, best_meta = ck.restore(loop.init_state(cfg, opt), which="best")
+    last, last_meta = ck.restore(loop.init_state(cfg, opt), which="last")
+    ck.close()
+    assert best_meta["step"] < last_meta["step"] == out["step"]
+    fresh = loop.init_state(cfg, opt)
+    for which, want in [(None, best), ("best", best), ("last", last)]:
+        got = loop.init_from_run(fresh, opt, str(pre), which)
+        chex.assert_trees_all_close(leaves(got), leaves(want), atol=0, rtol=0)
+    gap = jax.tree.map(lambda x, y: float(np.abs(x - y).max()), leaves(best), leaves(last))
+    assert max(jax.tree.leaves(gap)) > 1e-4  # so the two cases above test different things
+    # A misspelt value is refused before any workdir is made, init_from or not.
+    for init_from in (str(pre), None):
+        bad = override(cfg, ["train.init_from_checkpoint=latest"])
+        bad = dataclasses.replace(bad, train=dataclasses.replace(bad.train, init_from=init_from))
+        with pytest.raises(InputError, match="train.init_from_checkpoint.*'latest'"):
+            loop.train(bad, tmp_path / "bad", samples, progress=False)
+        assert not (tmp_path / "bad").exists()
 
 
 def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, samples, monkeypatch):

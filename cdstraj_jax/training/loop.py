@@ -224,18 +224,41 @@ def _ema_init(cfg: Config, params: model.Params) -> model.Params | None:
     return jax.tree.map(jnp.copy, params)
 
 
+INIT_FROM_CHECKPOINTS = ("best", "last")
+"""The values of ``train.init_from_checkpoint`` (``None`` means ``"best"``)."""
+
+
+def check_init_from_checkpoint(which: str | None) -> None:
+    """Raises :class:`InputError` unless ``which`` is ``None`` or one of the choices."""
+    if which not in (None, *INIT_FROM_CHECKPOINTS):
+        raise InputError(
+            None,
+            f"train.init_from_checkpoint: unknown value {which!r} "
+            f"(one of {', '.join(INIT_FROM_CHECKPOINTS)})",
+        )
+
+
 def init_from_run(
-    state: TrainState, optimizer: optax.GradientTransformation, workdir: str
+    state: TrainState,
+    optimizer: optax.GradientTransformation,
+    workdir: str,
+    which: str | None = None,
 ) -> TrainState:
-    """``state`` with the parameters of ``workdir``'s best checkpoint (its average, if it kept
-    one) and a fresh optimizer; this run's average, if it keeps one, starts from them too.
+    """``state`` with the parameters of ``workdir``'s best (or last) checkpoint (its average,
+    if it kept one) and a fresh optimizer; this run's average, if it keeps one, starts from
+    them too.
+
+    Args:
+        which: ``"best"`` (or ``None``) or ``"last"``: ``train.init_from_checkpoint``.
 
     Raises:
-        InputError: ``workdir`` is not a run, or its parameters do not fit this model.
+        InputError: ``which`` is neither, ``workdir`` is not a run, or its parameters do not
+            fit this model.
     """
     from cdstraj_jax.evaluation.evaluate import load_run
 
-    _, pre, _ = load_run(workdir)
+    check_init_from_checkpoint(which)
+    _, pre, _ = load_run(workdir, which=which or "best")
     want = jax.tree.map(lambda x: (x.shape, x.dtype), state.params.state)
     got = jax.tree.map(lambda x: (x.shape, x.dtype), pre.state)
     if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(
@@ -397,6 +420,7 @@ def train(
     t_start = time.perf_counter()
     workdir = Path(workdir)
     tc = cfg.train
+    check_init_from_checkpoint(tc.init_from_checkpoint)  # even unused, a typo is an error
     ds = SampleDataset(data_dir)
     ds.check_compatible(cfg.data)
     n_train = ds.num_samples("train")
@@ -413,7 +437,7 @@ def train(
     optimizer, mesh, steps = compiled_steps(cfg, total_steps, devices)
     state = init_state(cfg, optimizer)  # the structure to restore into, too
     if tc.init_from is not None and not resume:
-        state = init_from_run(state, optimizer, tc.init_from)
+        state = init_from_run(state, optimizer, tc.init_from, tc.init_from_checkpoint)
     prepare_workdir(workdir, cfg, resume=resume)
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
     epoch, start_batch, stale = 0, 0, 0  # stale: validations since the last new best
