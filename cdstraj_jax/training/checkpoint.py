@@ -20,6 +20,9 @@ import orbax.checkpoint as ocp
 
 from cdstraj_jax.errors import InputError
 
+CHECKPOINT_KINDS = ("best", "last")
+"""The ``which`` of :meth:`Checkpointer.restore`: the best on validation, or the latest."""
+
 
 def tree_shapes(tree) -> dict[str, list[int]]:
     """``{"path/to/leaf": shape}`` of a PyTree (for comparing model shapes before restoring)."""
@@ -106,7 +109,7 @@ class Checkpointer:
         return self._manager(which).latest_step()
 
     def _manager(self, which):
-        if which not in ("last", "best"):
+        if which not in CHECKPOINT_KINDS:
             raise ValueError(which)
         return self.last if which == "last" else self.best
 

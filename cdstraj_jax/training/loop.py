@@ -37,7 +37,7 @@ from cdstraj_jax.evaluation.evaluate import evaluate_params
 from cdstraj_jax.io import write_json
 from cdstraj_jax.models import cdstraj as model
 from cdstraj_jax.training import losses
-from cdstraj_jax.training.checkpoint import Checkpointer
+from cdstraj_jax.training.checkpoint import CHECKPOINT_KINDS, Checkpointer
 
 STAGES = ("mse", "nll")
 TRACE_COUNTS = {"train_step": 0}
@@ -224,17 +224,14 @@ def _ema_init(cfg: Config, params: model.Params) -> model.Params | None:
     return jax.tree.map(jnp.copy, params)
 
 
-INIT_FROM_CHECKPOINTS = ("best", "last")
-"""The values of ``train.init_from_checkpoint`` (``None`` means ``"best"``)."""
-
-
 def check_init_from_checkpoint(which: str | None) -> None:
-    """Raises :class:`InputError` unless ``which`` is ``None`` or one of the choices."""
-    if which not in (None, *INIT_FROM_CHECKPOINTS):
+    """Raises :class:`InputError` unless ``which`` (``train.init_from_checkpoint``) is ``None``
+    (the best) or one of the checkpoints a run keeps (:data:`CHECKPOINT_KINDS`)."""
+    if which not in (None, *CHECKPOINT_KINDS):
         raise InputError(
             None,
             f"train.init_from_checkpoint: unknown value {which!r} "
-            f"(one of {', '.join(INIT_FROM_CHECKPOINTS)})",
+            f"(one of {', '.join(CHECKPOINT_KINDS)})",
         )
 
 
