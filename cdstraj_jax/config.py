@@ -172,6 +172,11 @@ class DiffusionConfig:
             step at ``Γ − 1``), ``"leading"`` (the DDIM paper's: first step at
             ``(S − 1)⌊Γ/S⌋``) or ``"linspace"``; ``None`` is ``"trailing"``, so that records
             from before this key still match.
+        prediction: what the noise estimator outputs (``diffusion.PREDICTIONS``): ``"eps"``
+            (the paper's ``ε_θ``), ``"x0"`` (the clean residual futures) or ``"v"`` (Salimans
+            & Ho's ``v = √ᾱ ε − √(1 − ᾱ) x_0``); the loss regresses that target and the sampler
+            converts it to ``ε̂``. ``None`` is ``"eps"``, so that records from before this key
+            still match.
     """
 
     schedule: str = "linear"
@@ -187,6 +192,7 @@ class DiffusionConfig:
     eta: float = 0.0
     clip_x0: float | None = None
     timestep_spacing: str | None = None
+    prediction: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)

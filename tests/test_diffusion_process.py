@@ -1,4 +1,4 @@
-"""Forward process, x0 prediction, posterior and the ε loss."""
+"""Forward process, x0 prediction, posterior, the ε/x₀/v parametrizations and their losses."""
 
 from __future__ import annotations
 
@@ -9,12 +9,18 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.diffusion import (
+    PREDICTIONS,
+    as_eps,
+    denoising_loss,
+    eps_from_prediction,
     eps_loss,
     make_schedule,
     posterior,
     predict_x0,
+    prediction_target,
     q_sample,
 )
+from cdstraj_jax.errors import InputError
 
 SCHED = make_schedule("linear", 100)
 
@@ -167,3 +173,93 @@ def test_predict_x0_scalar_t(t):
     x = jnp.ones((2, 3))
     out = predict_x0(SCHED, x, jnp.int32(t), jnp.zeros_like(x))
     np.testing.assert_allclose(np.asarray(out), 1 / float(SCHED.sqrt_alpha_bars[t]), rtol=1e-6)
+
+
+def _gaussian_oracle(schedule, mu, s, prediction):
+    """The Bayes-optimal output E[y | x_t] of each parametrization, for x_0 ~ N(mu, s²).
+
+    y is linear in (x_0, ε) and x_t fixes one combination of them, so E[y | x_t] is the same
+    combination of E[x_0 | x_t] and E[ε | x_t].
+    """
+    eps_fn = _gaussian_eps(schedule, mu, s)
+
+    def fn(x, t, context):
+        ab = schedule.alpha_bars[t].reshape(t.shape + (1,) * (x.ndim - t.ndim))
+        eps = eps_fn(x, t, context)
+        x0 = (x - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
+        return {"eps": eps, "x0": x0, "v": jnp.sqrt(ab) * eps - jnp.sqrt(1 - ab) * x0}[prediction]
+
+    return fn
+
+
+@pytest.mark.parametrize("prediction", PREDICTIONS)
+def test_eps_from_prediction_inverts_the_target(prediction):
+    k1, k2 = jax.random.split(jax.random.key(6))
+    x0 = jax.random.normal(k1, (6, 5, 2))
+    noise = jax.random.normal(k2, (6, 5, 2))
+    t = jnp.array([0, 1, 10, 50, 98, 99])
+    xt = q_sample(SCHED, x0, t, noise)
+    target = prediction_target(SCHED, x0, t, noise, prediction)
+    # x0 → ε divides by √(1 − ᾱ_0) = 0.01 at t = 0, so float32 rounding of x_t grows 100×.
+    atol = 2e-3 if prediction == "x0" else 2e-5
+    chex.assert_trees_all_close(
+        eps_from_prediction(SCHED, xt, t, target, prediction), noise, atol=atol, rtol=1e-4
+    )
+
+
+def test_prediction_targets():
+    x0, noise, t = jnp.full((3, 2), 2.0), jnp.full((3, 2), -1.0), jnp.array([0, 50, 99])
+    a = np.asarray(SCHED.sqrt_alpha_bars)[np.asarray(t)][:, None]
+    s = np.asarray(SCHED.sqrt_one_minus_alpha_bars)[np.asarray(t)][:, None]
+    chex.assert_trees_all_close(prediction_target(SCHED, x0, t, noise, "eps"), noise)
+    chex.assert_trees_all_close(prediction_target(SCHED, x0, t, noise, "x0"), x0)
+    v = prediction_target(SCHED, x0, t, noise, "v")
+    np.testing.assert_allclose(np.asarray(v), np.broadcast_to(-a - 2 * s, (3, 2)), rtol=1e-6)
+    # v is a rotation of (x_0, ε): ‖v‖² + ‖√ᾱ x_0 + √(1−ᾱ) ε‖² = ‖x_0‖² + ‖ε‖².
+    xt = q_sample(SCHED, x0, t, noise)
+    np.testing.assert_allclose(np.asarray(v**2 + xt**2), 5.0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("prediction", PREDICTIONS)
+def test_denoising_loss_of_the_optimal_predictor(prediction):
+    # With σ_t² = 1 − ᾱ_t and r_t = ᾱ_t s² + σ_t²: Var(ε | x_t) = ᾱ_t s²/r_t,
+    # Var(x_0 | x_t) = s² σ_t²/r_t = Var(ε | x_t)/SNR_t and Var(v | x_t) = s²/r_t =
+    # Var(ε | x_t)(1 + 1/SNR_t): the minimum of each loss, averaged over the uniform t.
+    mu, s = 1.5, 0.5
+    ab = np.asarray(SCHED.alpha_bars, np.float64)
+    r = ab * s**2 + 1 - ab
+    expected = {"eps": ab * s**2 / r, "x0": s**2 * (1 - ab) / r, "v": s**2 / r}[prediction]
+    x0 = mu + s * jax.random.normal(jax.random.key(1), (4000, 2))
+    keys = jax.random.split(jax.random.key(2), 50)
+    fn = _gaussian_oracle(SCHED, mu, s, prediction)
+    losses = jax.jit(jax.vmap(lambda k: denoising_loss(fn, SCHED, x0, k, prediction=prediction)))(
+        keys
+    )
+    np.testing.assert_allclose(float(losses.mean()), expected.mean(), rtol=0.03)
+
+
+def test_eps_loss_is_denoising_loss_of_eps():
+    x0 = jax.random.normal(jax.random.key(7), (32, 3, 2))
+    mask = jnp.arange(32)[:, None] % 3 < jnp.arange(3)[None]
+    fn = lambda x, t, c: 0.3 * x  # noqa: E731
+    key = jax.random.key(8)
+    chex.assert_trees_all_equal(
+        eps_loss(fn, SCHED, x0, key, mask=mask),
+        denoising_loss(fn, SCHED, x0, key, prediction="eps", mask=mask),
+    )
+    # Same draws of t and ε, another target: the x₀-loss of the same network differs.
+    x0_loss = denoising_loss(fn, SCHED, x0, key, prediction="x0", mask=mask)
+    assert abs(float(x0_loss) - float(eps_loss(fn, SCHED, x0, key, mask=mask))) > 1e-3
+
+
+def test_unknown_prediction_is_refused():
+    x0 = jnp.zeros((2, 2))
+    with pytest.raises(InputError, match="unknown prediction 'score'"):
+        denoising_loss(lambda x, t, c: x, SCHED, x0, jax.random.key(0), prediction="score")
+    with pytest.raises(InputError, match="unknown prediction"):
+        as_eps(lambda x, t, c: x, SCHED, "x_0")
+
+
+def test_as_eps_of_eps_is_the_function_itself():
+    fn = jax.tree_util.Partial(lambda w, x, t, c: w * x, jnp.float32(2.0))
+    assert as_eps(fn, SCHED, "eps") is fn

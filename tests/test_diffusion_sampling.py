@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.diffusion import (
+    PREDICTIONS,
     SAMPLERS,
     Sampler,
+    as_eps,
     clip_denoised,
     inference_timesteps,
     make_schedule,
@@ -444,5 +446,61 @@ def test_clip_denoised_pytree_does_not_retrace():
 
     for w in (0.1, 0.2):
         e = clip_denoised(jax.tree_util.Partial(eps_fn, jnp.float32(w)), sched, 2.0)
+        jax.block_until_ready(f(e, jax.random.key(0)))
+    assert len(traces) == 1
+
+
+def gaussian_prediction(schedule, prediction, mu=MU, s=S):
+    """The optimal x₀- or v-output for Gaussian data, from the optimal ε (both are linear)."""
+    eps_fn = gaussian_eps(schedule, mu, s)
+
+    def fn(x, t, context):
+        ab = schedule.alpha_bars[t]
+        eps = eps_fn(x, t, context)
+        x0 = (x - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
+        return {"eps": eps, "x0": x0, "v": jnp.sqrt(ab) * eps - jnp.sqrt(1 - ab) * x0}[prediction]
+
+    return fn
+
+
+@pytest.mark.parametrize("prediction", PREDICTIONS)
+@pytest.mark.parametrize("method", ["ddpm", "ddim"])
+def test_as_eps_samples_like_the_eps_oracle(method, prediction):
+    # The three oracles are one function of x_t in three parametrizations, so through as_eps
+    # every sampler takes the same steps from the same key.
+    sched = make_schedule("linear", 100)
+    kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
+    ref = sample(gaussian_eps(sched), sched, jax.random.key(5), MU.shape, **kw)
+    fn = as_eps(gaussian_prediction(sched, prediction), sched, prediction)
+    got = sample(fn, sched, jax.random.key(5), MU.shape, **kw)
+    chex.assert_trees_all_close(got, ref, atol=2e-3, rtol=1e-3)
+
+
+def test_as_eps_of_a_constant_x0_lands_on_it():
+    # A denoiser that always says x̂_0 = c: deterministic DDIM returns x̂_0 at its last step.
+    sched = make_schedule("linear", 100)
+    c = jnp.asarray(MU, jnp.float32)
+    fn = as_eps(lambda x, t, context: c, sched, "x0")
+    out = sample(
+        fn, sched, jax.random.key(6), MU.shape, num_samples=8, method="ddim", num_inference_steps=10
+    )
+    chex.assert_trees_all_close(out, jnp.broadcast_to(c, out.shape), atol=1e-4)
+
+
+def test_as_eps_pytree_does_not_retrace():
+    sched = make_schedule("linear", 50)
+    f = jax.jit(
+        lambda e, k: sample(
+            e, sched, k, MU.shape, num_samples=2, method="ddim", num_inference_steps=5
+        )
+    )
+    traces = []
+
+    def fn(w, x, t, context):
+        traces.append(1)
+        return w * x
+
+    for w in (0.1, 0.2):
+        e = as_eps(jax.tree_util.Partial(fn, jnp.float32(w)), sched, "v")
         jax.block_until_ready(f(e, jax.random.key(0)))
     assert len(traces) == 1

@@ -5,11 +5,16 @@ Everything here is a pure function of arrays, independent of the model; see
 """
 
 from cdstraj_jax.diffusion.process import (
+    PREDICTIONS,
+    as_eps,
     clip_denoised,
+    denoising_loss,
+    eps_from_prediction,
     eps_loss,
     extract,
     posterior,
     predict_x0,
+    prediction_target,
     q_sample,
 )
 from cdstraj_jax.diffusion.sampling import (
@@ -38,14 +43,18 @@ from cdstraj_jax.diffusion.schedules import (
 
 __all__ = [
     "BETA_SCHEDULES",
+    "PREDICTIONS",
     "SAMPLERS",
     "Sampler",
     "Schedule",
     "affine_update",
+    "as_eps",
     "clip_denoised",
     "cosine_betas",
     "ddim_sampler",
     "ddpm_sampler",
+    "denoising_loss",
+    "eps_from_prediction",
     "eps_loss",
     "extract",
     "inference_timesteps",
@@ -54,6 +63,7 @@ __all__ = [
     "make_schedule",
     "posterior",
     "predict_x0",
+    "prediction_target",
     "q_sample",
     "quadratic_betas",
     "register_beta_schedule",

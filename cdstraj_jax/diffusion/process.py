@@ -1,4 +1,4 @@
-"""Forward process, posterior and the ε-prediction loss of the characterized diffusion.
+"""Forward process, posterior, parametrizations and the denoising loss of the diffusion.
 
 All functions are pure and shape-polymorphic. A timestep argument ``t`` is an integer array
 (``0 ≤ t < num_steps``, paper step ``δ = t + 1``) that is either a scalar or indexes the leading
@@ -16,8 +16,23 @@ import jax
 import jax.numpy as jnp
 
 from cdstraj_jax.diffusion.schedules import Schedule
+from cdstraj_jax.errors import InputError
 
-__all__ = ["eps_loss", "extract", "posterior", "predict_x0", "q_sample"]
+__all__ = [
+    "PREDICTIONS",
+    "as_eps",
+    "denoising_loss",
+    "eps_from_prediction",
+    "eps_loss",
+    "extract",
+    "posterior",
+    "predict_x0",
+    "prediction_target",
+    "q_sample",
+]
+
+PREDICTIONS = ("eps", "x0", "v")
+"""What the denoiser's output is taken to be (:func:`prediction_target`)."""
 
 
 def extract(arr: jax.Array, t: jax.Array, ndim: int) -> jax.Array:
@@ -73,6 +88,107 @@ def predict_x0(schedule: Schedule, x_t: jax.Array, t: jax.Array, eps: jax.Array)
     a = extract(schedule.sqrt_alpha_bars, t, x_t.ndim)
     s = extract(schedule.sqrt_one_minus_alpha_bars, t, x_t.ndim)
     return (x_t - s * eps) / a
+
+
+def _check_prediction(prediction: str) -> None:
+    if prediction not in PREDICTIONS:
+        raise InputError(None, f"unknown prediction {prediction!r}; known: {list(PREDICTIONS)}")
+
+
+def prediction_target(
+    schedule: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array, prediction: str
+) -> jax.Array:
+    """The regression target of a denoiser that predicts ``prediction``.
+
+    With ``x_t = √ᾱ_t x_0 + √(1 − ᾱ_t) ε`` (:func:`q_sample`) the target is ``ε`` (``"eps"``,
+    Ho et al. 2020), ``x_0`` (``"x0"``) or ``v = √ᾱ_t ε − √(1 − ᾱ_t) x_0`` (``"v"``, Salimans &
+    Ho 2022, eq. 7 of "Progressive distillation").
+
+    Args:
+        schedule: the noise schedule.
+        x0: clean data ``x_0``.
+        t: timesteps (scalar or over the leading axes of ``x0``).
+        noise: ``ε``, same shape as ``x0``.
+        prediction: one of :data:`PREDICTIONS`.
+
+    Returns:
+        The target, same shape as ``x0``.
+
+    Raises:
+        InputError: on an unknown ``prediction``.
+    """
+    _check_prediction(prediction)
+    if prediction == "eps":
+        return noise
+    if prediction == "x0":
+        return x0
+    a = extract(schedule.sqrt_alpha_bars, t, x0.ndim)
+    s = extract(schedule.sqrt_one_minus_alpha_bars, t, x0.ndim)
+    return a * noise - s * x0
+
+
+def eps_from_prediction(
+    schedule: Schedule, x_t: jax.Array, t: jax.Array, out: jax.Array, prediction: str
+) -> jax.Array:
+    """The noise estimate ``ε̂`` implied by a denoiser output of kind ``prediction``.
+
+    ``"eps"``: ``ε̂ = out``. ``"x0"``: ``ε̂ = (x_t − √ᾱ_t x̂_0)/√(1 − ᾱ_t)``. ``"v"``:
+    ``ε̂ = √(1 − ᾱ_t) x_t + √ᾱ_t v̂`` (from ``x_t`` and ``v`` being a rotation of ``(x_0, ε)``).
+    Every ε-based sampler then runs unchanged; for ``"x0"`` its implied ``x̂_0`` is the
+    network's own.
+
+    Args:
+        schedule: the noise schedule.
+        x_t: noisy data at step ``t``.
+        t: timesteps (scalar or over the leading axes of ``x_t``).
+        out: the denoiser's output, same shape as ``x_t``.
+        prediction: one of :data:`PREDICTIONS`.
+
+    Returns:
+        ``ε̂``, same shape as ``x_t``.
+
+    Raises:
+        InputError: on an unknown ``prediction``.
+    """
+    _check_prediction(prediction)
+    if prediction == "eps":
+        return out
+    a = extract(schedule.sqrt_alpha_bars, t, x_t.ndim)
+    s = extract(schedule.sqrt_one_minus_alpha_bars, t, x_t.ndim)
+    if prediction == "x0":
+        return (x_t - a * out) / s
+    return s * x_t + a * out
+
+
+@dataclasses.dataclass(frozen=True)
+class _AsEps:
+    prediction: str
+
+    def __call__(self, fn, schedule, x_t, t, context):
+        return eps_from_prediction(schedule, x_t, t, fn(x_t, t, context), self.prediction)
+
+
+def as_eps(fn: Callable, schedule: Schedule, prediction: str) -> Callable:
+    """``fn`` (a denoiser predicting ``prediction``) as the ``eps_fn`` the samplers take.
+
+    Args:
+        fn: ``fn(x_t, t, context) -> out`` (a function or a PyTree such as
+            ``jax.tree_util.Partial``).
+        schedule: the schedule the sampler runs.
+        prediction: one of :data:`PREDICTIONS`.
+
+    Returns:
+        ``fn`` itself for ``"eps"``; otherwise a ``jax.tree_util.Partial`` with the same call
+        signature that returns :func:`eps_from_prediction` of ``fn``'s output (a PyTree, so
+        the sampler's jit cache still hits across calls).
+
+    Raises:
+        InputError: on an unknown ``prediction``.
+    """
+    _check_prediction(prediction)
+    if prediction == "eps":
+        return fn
+    return jax.tree_util.Partial(_AsEps(prediction), fn, schedule)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +257,56 @@ def posterior(
     return mean, var, log_var
 
 
+def denoising_loss(
+    fn: Callable[[jax.Array, jax.Array, Any], jax.Array],
+    schedule: Schedule,
+    x0: jax.Array,
+    key: jax.Array,
+    *,
+    prediction: str = "eps",
+    context: Any = None,
+    mask: jax.Array | None = None,
+) -> jax.Array:
+    """The simple denoising loss (Ho et al. 2020, eq. 14) for an ε-, x₀- or v-predictor, masked.
+
+    Implements ``L = E_{t ~ U{0..Γ−1}, ε ~ N(0, I)} ‖y − f_θ(√ᾱ_t x_0 + √(1−ᾱ_t) ε, t, c)‖²``
+    with ``y`` the :func:`prediction_target` (``ε`` for ``"eps"``: DDPM's ε-loss), as the mean
+    over valid elements: ``Σ m ⊙ (y − ŷ)² / Σ m`` with ``m`` the mask broadcast to
+    ``x0.shape``. One ``t`` is drawn per example along the leading axis of ``x0``. The three
+    targets weight the steps differently: relative to the ε-loss, the x₀-loss weights step
+    ``t`` by ``SNR_t = ᾱ_t/(1 − ᾱ_t)`` and the v-loss by ``1 + SNR_t``, both in ``x_0``'s units.
+
+    Args:
+        fn: ``fn(x_t, t, context) -> ŷ``, called once with ``x_t`` of ``x0``'s shape and ``t``
+            of shape ``[x0.shape[0]]`` (int32).
+        schedule: the noise schedule.
+        x0: clean data, leading axis the batch (e.g. ``[B, F, 2]`` futures).
+        key: a PRNG key; split into one key for ``t`` and one for ``ε``.
+        prediction: one of :data:`PREDICTIONS`, what ``fn`` predicts.
+        context: passed to ``fn`` unchanged.
+        mask: optional validity mask broadcastable to ``x0`` when aligned on the leading axes
+            (e.g. ``[B]`` agents or ``[B, F]`` future steps); 1/True where the target is real.
+
+    Returns:
+        The scalar loss (0 when the mask is all false).
+
+    Raises:
+        InputError: on an unknown ``prediction``.
+    """
+    _check_prediction(prediction)
+    key_t, key_eps = jax.random.split(key)
+    t = jax.random.randint(key_t, (x0.shape[0],), 0, schedule.num_steps, dtype=jnp.int32)
+    noise = jax.random.normal(key_eps, x0.shape, x0.dtype)
+    x_t = q_sample(schedule, x0, t, noise)
+    target = prediction_target(schedule, x0, t, noise, prediction)
+    err = jnp.square(target - fn(x_t, t, context))
+    if mask is None:
+        return jnp.mean(err)
+    m = jnp.asarray(mask, dtype=err.dtype)
+    m = jnp.broadcast_to(m.reshape(m.shape + (1,) * (err.ndim - m.ndim)), err.shape)
+    return jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
 def eps_loss(
     eps_fn: Callable[[jax.Array, jax.Array, Any], jax.Array],
     schedule: Schedule,
@@ -152,9 +318,8 @@ def eps_loss(
 ) -> jax.Array:
     """The simple ε-prediction loss of DDPM (Ho et al. 2020, eq. 14), masked.
 
-    Implements ``L = E_{t ~ U{0..Γ−1}, ε ~ N(0, I)} ‖ε − ε_θ(√ᾱ_t x_0 + √(1−ᾱ_t) ε, t, c)‖²``
-    as the mean over valid elements: ``Σ m ⊙ (ε − ε̂)² / Σ m`` with ``m`` the mask broadcast to
-    ``x0.shape``. One ``t`` is drawn per example along the leading axis of ``x0``.
+    Implements ``L = E_{t ~ U{0..Γ−1}, ε ~ N(0, I)} ‖ε − ε_θ(√ᾱ_t x_0 + √(1−ᾱ_t) ε, t, c)‖²``:
+    :func:`denoising_loss` with ``prediction="eps"`` (the same draws of ``t`` and ``ε``).
 
     Args:
         eps_fn: ``eps_fn(x_t, t, context) -> ε̂``, called once with ``x_t`` of ``x0``'s shape and
@@ -169,13 +334,4 @@ def eps_loss(
     Returns:
         The scalar loss (0 when the mask is all false).
     """
-    key_t, key_eps = jax.random.split(key)
-    t = jax.random.randint(key_t, (x0.shape[0],), 0, schedule.num_steps, dtype=jnp.int32)
-    noise = jax.random.normal(key_eps, x0.shape, x0.dtype)
-    x_t = q_sample(schedule, x0, t, noise)
-    err = jnp.square(noise - eps_fn(x_t, t, context))
-    if mask is None:
-        return jnp.mean(err)
-    m = jnp.asarray(mask, dtype=err.dtype)
-    m = jnp.broadcast_to(m.reshape(m.shape + (1,) * (err.ndim - m.ndim)), err.shape)
-    return jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return denoising_loss(eps_fn, schedule, x0, key, prediction="eps", context=context, mask=mask)

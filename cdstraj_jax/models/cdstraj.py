@@ -90,7 +90,8 @@ class Outputs:
             ``max_neighbours`` nearest).
         nbr_spread: ``[B, N, F, 2]`` standard deviation of the K units, metres.
         nbr_units: ``[B, N, K, F, 2]`` the K denoised units as futures, metres, when asked.
-        eps_loss: scalar ε-prediction loss of the diffusion branch (training only).
+        eps_loss: scalar denoising loss of the diffusion branch (training only): the ε-loss,
+            or the x₀- or v-loss under ``diffusion.prediction``.
     """
 
     mode_log_probs: jax.Array
@@ -274,9 +275,10 @@ class CDSTraj(nnx.Module):
     ) -> dict[str, jax.Array]:
         """The characterized diffusion (eq. 4) of the ``M`` nearest neighbours' futures.
 
-        In training the ε-loss is computed on the true futures, and the units are sampled with
-        the denoiser and its context under ``stop_gradient`` (the ε-loss alone trains them), so
-        ``Ω`` and the fusion learn from exactly the kind of units they get at inference.
+        In training the denoising loss (ε-, x₀- or v-target, ``diffusion.prediction``) is
+        computed on the true futures, and the units are sampled with the denoiser and its
+        context under ``stop_gradient`` (the denoising loss alone trains them), so ``Ω`` and
+        the fusion learn from exactly the kind of units they get at inference.
 
         Returns:
             ``sel_valid [B, M]`` (the first ``M`` compacted neighbours),
@@ -290,6 +292,7 @@ class CDSTraj(nnx.Module):
         m_sel = min(dc.max_neighbours, n)
         key_eps, key_units = jax.random.split(key)
         schedule = make_schedule(cfg)
+        prediction = dc.prediction or "eps"
 
         valid_agents = jnp.concatenate([jnp.ones((b, 1), bool), x["nbr_valid"]], axis=1)
         ctx = self.context(x["agents"], x["agent_mask"], valid_agents)[:, 1 : 1 + m_sel]
@@ -305,11 +308,12 @@ class CDSTraj(nnx.Module):
             fut_mask = fut_mask & x["sample_mask"][:, None, None]
             x0 = jnp.where(fut_mask[..., None], (first(x["nbr_fut"]) - cv_sel) / scale, 0.0)
             prep = self.denoiser.prepare(ctx_sel.reshape(b * m_sel, -1))
-            out["eps_loss"] = diffusion.eps_loss(
+            out["eps_loss"] = diffusion.denoising_loss(
                 lambda xt, t, p: self.denoiser(xt, t, p),
                 schedule,
                 x0.reshape(b * m_sel, f, 2),
                 key_eps,
+                prediction=prediction,
                 context=prep,
                 mask=fut_mask.reshape(b * m_sel, f),
             )
@@ -318,7 +322,7 @@ class CDSTraj(nnx.Module):
             st = jax.lax.stop_gradient(st)
             ctx_sel = jax.lax.stop_gradient(ctx_sel)
         # eps_fn as a PyTree (static graph, traced state): the sampler's jit cache hits.
-        eps_fn = jax.tree_util.Partial(_DenoiserFn(gd), st)
+        eps_fn = diffusion.as_eps(jax.tree_util.Partial(_DenoiserFn(gd), st), schedule, prediction)
         if dc.clip_x0 is not None:
             eps_fn = diffusion.clip_denoised(eps_fn, schedule, dc.clip_x0)
         prep = nnx.merge(gd, st).prepare(ctx_sel)  # hoisted out of the reverse scan, [B, M, ·]
@@ -460,6 +464,12 @@ def _check(config: Config) -> None:
                 None,
                 f"diffusion.timestep_spacing {dc.timestep_spacing!r} is not one of "
                 f"{list(diffusion.TIMESTEP_SPACINGS)} (or null: trailing)",
+            )
+        if dc.prediction not in (None, *diffusion.PREDICTIONS):
+            raise InputError(
+                None,
+                f"diffusion.prediction {dc.prediction!r} is not one of "
+                f"{list(diffusion.PREDICTIONS)} (or null: eps)",
             )
         if dc.train_units < 2 or dc.num_units < 1:
             raise InputError(
