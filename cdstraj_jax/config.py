@@ -232,6 +232,12 @@ class TrainConfig:
             validations, so every stage trains at least ``patience`` epochs (or all of its
             epochs) even when an earlier stage holds the best checkpoint; the best
             checkpoint is still the best over all validations.
+        early_stopping_against: what a validation must beat to reset the patience count:
+            ``"best"`` (the best so far over all stages; ``None`` means the same, so records
+            from before this key match) or ``"stage_best"`` (the best so far in its own stage,
+            so an NLL stage that is still improving goes on training even while an MSE-stage
+            checkpoint holds the best; the best checkpoint is still the best over all
+            validations).
         tensorboard: also write TensorBoard event files.
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
@@ -273,6 +279,7 @@ class TrainConfig:
     best_metric: str = "val_rmse_mean_m"
     early_stopping_patience: int | None = None
     early_stopping_per_stage: bool = True
+    early_stopping_against: str | None = None
     tensorboard: bool = True
     init_from: str | None = None
     init_from_checkpoint: str | None = None

@@ -278,13 +278,14 @@ def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
     assert not (tmp_path / "new").exists()
 
 
-def scripted_validation(monkeypatch, *, per_stage: bool):
-    """2 MSE + 2 NLL epochs, patience 2, and a validation that only gets worse after the
-    first epoch (1, 2, 3, 4 m); each call to the returned ``restart`` replays it from 1 m."""
+def scripted_validation(monkeypatch, *, per_stage: bool, values=(1.0, 2.0, 3.0, 4.0), against=None):
+    """2 MSE + ``len(values) − 2`` NLL epochs, patience 2, and a scripted validation (by
+    default one that only gets worse after the first epoch: 1, 2, 3, 4 m); each call to the
+    returned ``restart`` replays it from the start."""
     state = {}
 
     def restart():
-        state["values"] = iter([1.0, 2.0, 3.0, 4.0])
+        state["values"] = iter(values)
 
     restart()
     monkeypatch.setattr(
@@ -293,9 +294,10 @@ def scripted_validation(monkeypatch, *, per_stage: bool):
     tc = dataclasses.replace(
         CFG.train,
         mse_epochs=2,
-        nll_epochs=2,
+        nll_epochs=len(values) - 2,
         early_stopping_patience=2,
         early_stopping_per_stage=per_stage,
+        early_stopping_against=against,
         tensorboard=False,
         # Only the epoch-end (and interrupt) checkpoints, which hold the patience count; the
         # periodic ones cost an orbax save each and test nothing here.
@@ -324,6 +326,46 @@ def test_early_stopping_patience_counts_within_a_stage(
     assert summary["stopped_early"] is (not per_stage)
     assert (summary["best"]["epoch"], summary["best"]["stage"]) == (1, "mse")
     assert [e["stage"] for e in summary["epochs"]] == ["mse", "mse", "nll", "nll"][:epochs_run]
+
+
+# The NLL stage improves on itself (3.0 → 2.5) but never on the MSE stage's 1.0 m, then stalls.
+STAGE_VALUES = (1.0, 2.0, 3.0, 2.5, 2.6, 2.7, 2.0)
+
+
+@pytest.mark.parametrize(("against", "epochs_run"), [(None, 4), ("stage_best", 6)])
+def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch, against, epochs_run):
+    # Against the best over all stages, the NLL stage's 3.0 and 2.5 are two stale validations;
+    # against its own best they are two new ones, and only 2.6 and 2.7 count.
+    cfg, restart = scripted_validation(
+        monkeypatch, per_stage=True, values=STAGE_VALUES, against=against
+    )
+    out = loop.train(cfg, tmp_path / "r", samples, progress=False)
+    records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records if r["kind"] == "epoch"] == list(range(1, epochs_run + 1))
+    assert out["status"] == "early_stopped"
+    assert out["best"]["val_rmse_mean_m"] == 1.0  # the best checkpoint is still the global one
+    if against != "stage_best":
+        return
+    # Interrupted one step into epoch 6, after the stage's best (2.5) and one stale
+    # validation: the resume must remember both, or it stops at another epoch.
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    per_epoch = SampleDataset(samples).num_batches("train", cfg.train.batch_size)
+    restart()
+    part = loop.train(
+        cfg, tmp_path / "b", samples, progress=False, stop_after_steps=5 * per_epoch + 1
+    )
+    assert part["status"] == "interrupted"
+    ck = Checkpointer(tmp_path / "b")
+    meta = ck.read_meta()
+    ck.close()
+    assert (meta["stale"], meta["stage_best"]) == (1, 2.5)
+    again = loop.train(cfg, tmp_path / "b", samples, progress=False, resume=True)
+    assert (again["status"], again["step"]) == (out["status"], out["step"])
+    bad = override(cfg, ["train.early_stopping_against=stage"])
+    with pytest.raises(InputError, match="train.early_stopping_against.*'stage'"):
+        loop.train(bad, tmp_path / "bad", samples, progress=False)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_init_from_checkpoint_picks_the_best_or_the_last(tmp_path, samples, monkeypatch):

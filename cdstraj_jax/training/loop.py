@@ -235,6 +235,22 @@ def check_init_from_checkpoint(which: str | None) -> None:
         )
 
 
+EARLY_STOPPING_AGAINST = ("best", "stage_best")
+"""The ``train.early_stopping_against`` values: what a validation must beat to reset the
+patience count (the best so far over all stages, or the best so far in its own stage)."""
+
+
+def check_early_stopping_against(against: str | None) -> None:
+    """Raises :class:`InputError` unless ``against`` (``train.early_stopping_against``) is
+    ``None`` (``"best"``) or one of :data:`EARLY_STOPPING_AGAINST`."""
+    if against not in (None, *EARLY_STOPPING_AGAINST):
+        raise InputError(
+            None,
+            f"train.early_stopping_against: unknown value {against!r} "
+            f"(one of {', '.join(EARLY_STOPPING_AGAINST)})",
+        )
+
+
 def init_from_run(
     state: TrainState,
     optimizer: optax.GradientTransformation,
@@ -418,6 +434,8 @@ def train(
     workdir = Path(workdir)
     tc = cfg.train
     check_init_from_checkpoint(tc.init_from_checkpoint)  # even unused, a typo is an error
+    check_early_stopping_against(tc.early_stopping_against)
+    against_stage = tc.early_stopping_against == "stage_best"
     ds = SampleDataset(data_dir)
     ds.check_compatible(cfg.data)
     n_train = ds.num_samples("train")
@@ -438,6 +456,7 @@ def train(
     prepare_workdir(workdir, cfg, resume=resume)
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
     epoch, start_batch, stale = 0, 0, 0  # stale: validations since the last new best
+    stage_best = math.inf  # the best validation so far in the current stage
     prior_s = 0.0  # wall time of earlier sessions, up to the checkpoint resumed from
     if resume:
         state, meta = ckpt.restore(state)
@@ -445,6 +464,8 @@ def train(
         # Early stopping continues where it was, so a resumed run stops where an
         # uninterrupted one would (checkpoints from before it was saved restart at 0).
         stale = int(meta.get("stale", 0))
+        if meta.get("stage_best") is not None:
+            stage_best = float(meta["stage_best"])
         # Checkpoints from before the time was saved count from this session on.
         prior_s = float(meta.get("train_s", 0.0))
     base_key = jax.random.key(tc.seed)
@@ -479,6 +500,7 @@ def train(
             "step": step_i,
             "stage": stage_of_epoch(cfg, min(e, epochs - 1)),
             "stale": stale,
+            "stage_best": stage_best if math.isfinite(stage_best) else None,
             "train_s": train_s(),
         }
 
@@ -490,8 +512,10 @@ def train(
                 # worse than the MSE stage's best; counting those validations against the
                 # new stage would stop it before its σ has trained.
                 new_stage = epoch > 0 and stage != stage_of_epoch(cfg, epoch - 1)
-                if tc.early_stopping_per_stage and new_stage:
-                    stale = 0
+                if new_stage:
+                    stage_best = math.inf
+                    if tc.early_stopping_per_stage:
+                        stale = 0
                 for b, batch in train_batch(ds, cfg, epoch, start_batch):
                     state, metrics = steps[stage](state, _device_batch(batch, mesh), base_key)
                     step_i += 1
@@ -549,10 +573,12 @@ def train(
                     log.write(rec)
                     metric = rec.get(tc.best_metric)
                     if metric is not None and math.isfinite(metric):
-                        if ckpt.save_best(step_i, state, meta_at(epoch, 0), metric, tc.best_metric):
-                            stale = 0
-                        else:
-                            stale += 1
+                        new_best = ckpt.save_best(
+                            step_i, state, meta_at(epoch, 0), metric, tc.best_metric
+                        )
+                        new_stage_best = metric < stage_best
+                        stage_best = min(stage_best, metric)
+                        stale = 0 if (new_stage_best if against_stage else new_best) else stale + 1
                     # After the patience update, so that a resume from here counts it.
                     ckpt.save(step_i, state, meta_at(epoch, 0))
                     patience = tc.early_stopping_patience
