@@ -431,7 +431,15 @@ def test_clip_denoised_bounds_a_bad_estimator():
     assert bool(jnp.all(jnp.isfinite(tame)))
 
 
-def test_clip_denoised_pytree_does_not_retrace():
+@pytest.mark.parametrize(
+    "wrap",
+    [
+        lambda fn, sched: clip_denoised(fn, sched, 2.0),
+        lambda fn, sched: as_eps(fn, sched, "v"),
+    ],
+    ids=["clip_denoised", "as_eps"],
+)
+def test_wrapped_eps_pytree_does_not_retrace(wrap):
     sched = make_schedule("linear", 50)
     f = jax.jit(
         lambda e, k: sample(
@@ -445,7 +453,7 @@ def test_clip_denoised_pytree_does_not_retrace():
         return w * x
 
     for w in (0.1, 0.2):
-        e = clip_denoised(jax.tree_util.Partial(eps_fn, jnp.float32(w)), sched, 2.0)
+        e = wrap(jax.tree_util.Partial(eps_fn, jnp.float32(w)), sched)
         jax.block_until_ready(f(e, jax.random.key(0)))
     assert len(traces) == 1
 
@@ -485,22 +493,3 @@ def test_as_eps_of_a_constant_x0_lands_on_it():
         fn, sched, jax.random.key(6), MU.shape, num_samples=8, method="ddim", num_inference_steps=10
     )
     chex.assert_trees_all_close(out, jnp.broadcast_to(c, out.shape), atol=1e-4)
-
-
-def test_as_eps_pytree_does_not_retrace():
-    sched = make_schedule("linear", 50)
-    f = jax.jit(
-        lambda e, k: sample(
-            e, sched, k, MU.shape, num_samples=2, method="ddim", num_inference_steps=5
-        )
-    )
-    traces = []
-
-    def fn(w, x, t, context):
-        traces.append(1)
-        return w * x
-
-    for w in (0.1, 0.2):
-        e = as_eps(jax.tree_util.Partial(fn, jnp.float32(w)), sched, "v")
-        jax.block_until_ready(f(e, jax.random.key(0)))
-    assert len(traces) == 1
