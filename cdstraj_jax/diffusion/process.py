@@ -273,8 +273,11 @@ def denoising_loss(
     with ``y`` the :func:`prediction_target` (``ε`` for ``"eps"``: DDPM's ε-loss), as the mean
     over valid elements: ``Σ m ⊙ (y − ŷ)² / Σ m`` with ``m`` the mask broadcast to
     ``x0.shape``. One ``t`` is drawn per example along the leading axis of ``x0``. The three
-    targets weight the steps differently: relative to the ε-loss, the x₀-loss weights step
-    ``t`` by ``SNR_t = ᾱ_t/(1 − ᾱ_t)`` and the v-loss by ``1 + SNR_t``, both in ``x_0``'s units.
+    targets weight the steps differently. Measured in ``x_0``'s error (``x_t`` fixed,
+    ``Δε = −√SNR_t Δx_0``, ``SNR_t = ᾱ_t/(1 − ᾱ_t)``) the ε-loss weights step ``t`` by
+    ``SNR_t``, the x₀-loss by 1 and the v-loss by ``1 + SNR_t``; so relative to the ε-loss the
+    x₀-loss weights it by ``1/SNR_t`` (towards the noisy end) and the v-loss by
+    ``1 + 1/SNR_t``.
 
     Args:
         fn: ``fn(x_t, t, context) -> ŷ``, called once with ``x_t`` of ``x0``'s shape and ``t``
