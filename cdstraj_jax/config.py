@@ -237,7 +237,10 @@ class TrainConfig:
             from before this key match) or ``"stage_best"`` (the best so far in its own stage,
             so an NLL stage that is still improving goes on training even while an MSE-stage
             checkpoint holds the best; the best checkpoint is still the best over all
-            validations).
+            validations). A stage's first validation is always its best so far, so under
+            ``"stage_best"`` the count restarts with every stage whatever
+            ``early_stopping_per_stage`` says. A checkpoint from before this key resumes with
+            no stage best, so its next validation restarts the count.
         tensorboard: also write TensorBoard event files.
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
