@@ -362,6 +362,31 @@ def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch, a
     assert (meta["stale"], meta["stage_best"]) == (1, 2.5)
     again = loop.train(cfg, tmp_path / "b", samples, progress=False, resume=True)
     assert (again["status"], again["step"]) == (out["status"], out["step"])
+    # Interrupted on the last step of epoch 3, before its validation: the resume validates
+    # epoch 3 (it used to start at epoch 4 and skip it), and the epoch-end checkpoint of the
+    # same step replaces the interrupt's metadata with the counts after that validation.
+    restart()
+    part = loop.train(cfg, tmp_path / "c", samples, progress=False, stop_after_steps=3 * per_epoch)
+    ck = Checkpointer(tmp_path / "c")
+    assert (ck.read_meta()["epoch"], ck.read_meta()["batch"]) == (2, per_epoch)
+    ck.close()
+    loop.train(
+        cfg,
+        tmp_path / "c",
+        samples,
+        progress=False,
+        resume=True,
+        stop_after_steps=3 * per_epoch + 1,
+    )
+    ck = Checkpointer(tmp_path / "c")
+    meta = ck.read_meta(3 * per_epoch)
+    ck.close()
+    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (3, 0, 0, 3.0)
+    again = loop.train(cfg, tmp_path / "c", samples, progress=False, resume=True)
+    assert (again["status"], again["step"]) == (out["status"], out["step"])
+    lines = (tmp_path / "c" / "metrics.jsonl").read_text().splitlines()
+    validated = [json.loads(x)["epoch"] for x in lines if json.loads(x)["kind"] == "epoch"]
+    assert validated == list(range(1, epochs_run + 1))
     bad = override(cfg, ["train.early_stopping_against=stage"])
     with pytest.raises(InputError, match="train.early_stopping_against.*'stage'"):
         loop.train(bad, tmp_path / "bad", samples, progress=False)

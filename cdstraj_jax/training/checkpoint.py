@@ -24,6 +24,10 @@ CHECKPOINT_KINDS = ("best", "last")
 """The ``which`` of :meth:`Checkpointer.restore`: the best on validation, or the latest."""
 
 
+def _without_time(meta: dict) -> dict:
+    return {k: v for k, v in meta.items() if k != "train_s"}
+
+
 def tree_shapes(tree) -> dict[str, list[int]]:
     """``{"path/to/leaf": shape}`` of a PyTree (for comparing model shapes before restoring)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
@@ -74,10 +78,21 @@ class Checkpointer:
         )
 
     def save(self, step: int, state, meta: dict) -> None:
-        """Saves ``state`` (arrays only) and ``meta`` as the newest checkpoint at ``step``."""
+        """Saves ``state`` (arrays only) and ``meta`` as the newest checkpoint at ``step``.
+
+        A second save at the newest checkpoint's step (the epoch-end save after the
+        validation, where a periodic or interrupt save of the same step holds the position and
+        patience count from before it) replaces that checkpoint's metadata; the arrays are the
+        same step's. It is skipped when nothing but the wall time ``train_s`` would change.
+        """
         meta = {**meta, "shapes": tree_shapes(state)}
         if self.last.latest_step() == step:
-            return
+            old = self.read_meta(step)
+            if _without_time(old) == _without_time(meta):
+                return
+            # The older kept checkpoints stay, so a failure between these two calls leaves a
+            # consistent (earlier) point to resume from.
+            self.last.delete(step)
         self.last.save(step, args=self._args(state, meta))
         self.last.wait_until_finished()
 

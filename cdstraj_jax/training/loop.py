@@ -528,7 +528,9 @@ def train(
                             f"stopped. The last good checkpoint is step {last} in "
                             f"{workdir / 'checkpoints' / 'last'}"
                         )
-                    position = (epoch, b + 1) if b + 1 < steps_per_epoch else (epoch + 1, 0)
+                    # After an epoch's last batch the position is (epoch, steps_per_epoch), not
+                    # (epoch + 1, 0): a run resumed from there still validates this epoch.
+                    position = (epoch, b + 1)
                     if step_i % tc.log_every_steps == 0 or step_i == total_steps:
                         now = time.perf_counter()
                         rate = (step_i - n_last) / max(now - t_last, 1e-9)
