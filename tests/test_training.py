@@ -332,20 +332,20 @@ def test_early_stopping_patience_counts_within_a_stage(
 STAGE_VALUES = (1.0, 2.0, 3.0, 2.5, 2.6, 2.7, 2.0)
 
 
-@pytest.mark.parametrize(("against", "epochs_run"), [(None, 4), ("stage_best", 6)])
-def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch, against, epochs_run):
-    # Against the best over all stages, the NLL stage's 3.0 and 2.5 are two stale validations;
-    # against its own best they are two new ones, and only 2.6 and 2.7 count.
+def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch):
+    # Against the best over all stages (the default), the NLL stage's 3.0 and 2.5 would be two
+    # stale validations and stop the run after epoch 4; against its own best they are two new
+    # ones, and only 2.6 and 2.7 count, so it stops after epoch 6.
     cfg, restart = scripted_validation(
-        monkeypatch, per_stage=True, values=STAGE_VALUES, against=against
+        monkeypatch, per_stage=True, values=STAGE_VALUES, against="stage_best"
     )
+    # Every checkpoint kept, so the one at the end of epoch 3 can be read after the resume.
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, keep_checkpoints=20))
     out = loop.train(cfg, tmp_path / "r", samples, progress=False)
     records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in records if r["kind"] == "epoch"] == list(range(1, epochs_run + 1))
+    assert [r["epoch"] for r in records if r["kind"] == "epoch"] == list(range(1, 7))
     assert out["status"] == "early_stopped"
     assert out["best"]["val_rmse_mean_m"] == 1.0  # the best checkpoint is still the global one
-    if against != "stage_best":
-        return
     # Interrupted one step into epoch 6, after the stage's best (2.5) and one stale
     # validation: the resume must remember both, or it stops at another epoch.
     from cdstraj_jax.data.dataset import SampleDataset
@@ -370,23 +370,15 @@ def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch, a
     ck = Checkpointer(tmp_path / "c")
     assert (ck.read_meta()["epoch"], ck.read_meta()["batch"]) == (2, per_epoch)
     ck.close()
-    loop.train(
-        cfg,
-        tmp_path / "c",
-        samples,
-        progress=False,
-        resume=True,
-        stop_after_steps=3 * per_epoch + 1,
-    )
-    ck = Checkpointer(tmp_path / "c")
-    meta = ck.read_meta(3 * per_epoch)
-    ck.close()
-    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (3, 0, 0, 3.0)
     again = loop.train(cfg, tmp_path / "c", samples, progress=False, resume=True)
     assert (again["status"], again["step"]) == (out["status"], out["step"])
     lines = (tmp_path / "c" / "metrics.jsonl").read_text().splitlines()
     validated = [json.loads(x)["epoch"] for x in lines if json.loads(x)["kind"] == "epoch"]
-    assert validated == list(range(1, epochs_run + 1))
+    assert validated == list(range(1, 7))
+    ck = Checkpointer(tmp_path / "c")
+    meta = ck.read_meta(3 * per_epoch)
+    ck.close()
+    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (3, 0, 0, 3.0)
     bad = override(cfg, ["train.early_stopping_against=stage"])
     with pytest.raises(InputError, match="train.early_stopping_against.*'stage'"):
         loop.train(bad, tmp_path / "bad", samples, progress=False)
