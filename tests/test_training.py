@@ -339,46 +339,42 @@ def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch):
     cfg, restart = scripted_validation(
         monkeypatch, per_stage=True, values=STAGE_VALUES, against="stage_best"
     )
-    # Every checkpoint kept, so the one at the end of epoch 3 can be read after the resume.
+    # Every checkpoint kept, so the one at the end of epoch 5 can be read after the resume.
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, keep_checkpoints=20))
     out = loop.train(cfg, tmp_path / "r", samples, progress=False)
     records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records if r["kind"] == "epoch"] == list(range(1, 7))
     assert out["status"] == "early_stopped"
     assert out["best"]["val_rmse_mean_m"] == 1.0  # the best checkpoint is still the global one
-    # Interrupted one step into epoch 6, after the stage's best (2.5) and one stale
-    # validation: the resume must remember both, or it stops at another epoch.
+    # Interrupted on the last step of epoch 5, before its validation, with the stage's best
+    # (2.5) from epoch 4 and no stale validation yet. The resume must validate epoch 5 (it
+    # used to start at epoch 6 and skip it) and remember the stage's best (from infinity,
+    # 2.6 would be a new best), or it stops at another step; the epoch-end checkpoint of the
+    # same step replaces the interrupt's metadata with the counts after that validation.
     from cdstraj_jax.data.dataset import SampleDataset
 
     per_epoch = SampleDataset(samples).num_batches("train", cfg.train.batch_size)
     restart()
-    part = loop.train(
-        cfg, tmp_path / "b", samples, progress=False, stop_after_steps=5 * per_epoch + 1
-    )
+    part = loop.train(cfg, tmp_path / "b", samples, progress=False, stop_after_steps=5 * per_epoch)
     assert part["status"] == "interrupted"
     ck = Checkpointer(tmp_path / "b")
     meta = ck.read_meta()
     ck.close()
-    assert (meta["stale"], meta["stage_best"]) == (1, 2.5)
+    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (
+        4,
+        per_epoch,
+        0,
+        2.5,
+    )
     again = loop.train(cfg, tmp_path / "b", samples, progress=False, resume=True)
     assert (again["status"], again["step"]) == (out["status"], out["step"])
-    # Interrupted on the last step of epoch 3, before its validation: the resume validates
-    # epoch 3 (it used to start at epoch 4 and skip it), and the epoch-end checkpoint of the
-    # same step replaces the interrupt's metadata with the counts after that validation.
-    restart()
-    part = loop.train(cfg, tmp_path / "c", samples, progress=False, stop_after_steps=3 * per_epoch)
-    ck = Checkpointer(tmp_path / "c")
-    assert (ck.read_meta()["epoch"], ck.read_meta()["batch"]) == (2, per_epoch)
-    ck.close()
-    again = loop.train(cfg, tmp_path / "c", samples, progress=False, resume=True)
-    assert (again["status"], again["step"]) == (out["status"], out["step"])
-    lines = (tmp_path / "c" / "metrics.jsonl").read_text().splitlines()
+    lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     validated = [json.loads(x)["epoch"] for x in lines if json.loads(x)["kind"] == "epoch"]
     assert validated == list(range(1, 7))
-    ck = Checkpointer(tmp_path / "c")
-    meta = ck.read_meta(3 * per_epoch)
+    ck = Checkpointer(tmp_path / "b")
+    meta = ck.read_meta(5 * per_epoch)
     ck.close()
-    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (3, 0, 0, 3.0)
+    assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (5, 0, 1, 2.5)
     bad = override(cfg, ["train.early_stopping_against=stage"])
     with pytest.raises(InputError, match="train.early_stopping_against.*'stage'"):
         loop.train(bad, tmp_path / "bad", samples, progress=False)
