@@ -175,7 +175,7 @@ def test_predict_x0_scalar_t(t):
     np.testing.assert_allclose(np.asarray(out), 1 / float(SCHED.sqrt_alpha_bars[t]), rtol=1e-6)
 
 
-def _gaussian_oracle(schedule, mu, s, prediction):
+def gaussian_oracle(schedule, mu, s, prediction):
     """The Bayes-optimal output E[y | x_t] of each parametrization, for x_0 ~ N(mu, s²).
 
     y is linear in (x_0, ε) and x_t fixes one combination of them, so E[y | x_t] is the same
@@ -231,7 +231,7 @@ def test_denoising_loss_of_the_optimal_predictor(prediction):
     expected = {"eps": ab * s**2 / r, "x0": s**2 * (1 - ab) / r, "v": s**2 / r}[prediction]
     x0 = mu + s * jax.random.normal(jax.random.key(1), (4000, 2))
     keys = jax.random.split(jax.random.key(2), 50)
-    fn = _gaussian_oracle(SCHED, mu, s, prediction)
+    fn = gaussian_oracle(SCHED, mu, s, prediction)
     losses = jax.jit(jax.vmap(lambda k: denoising_loss(fn, SCHED, x0, k, prediction=prediction)))(
         keys
     )

@@ -22,6 +22,7 @@ from cdstraj_jax.diffusion import (
     standard_normal,
 )
 from cdstraj_jax.errors import InputError
+from tests.test_diffusion_process import gaussian_oracle
 
 # Per-dimension data distribution x_0 ~ N(MU, S²) for one sample of shape (2, 4).
 MU = np.array([[1.5, -1.0, 0.0, 3.0], [0.5, 2.0, -2.5, 0.25]])
@@ -458,19 +459,6 @@ def test_wrapped_eps_pytree_does_not_retrace(wrap):
     assert len(traces) == 1
 
 
-def gaussian_prediction(schedule, prediction, mu=MU, s=S):
-    """The optimal x₀- or v-output for Gaussian data, from the optimal ε (both are linear)."""
-    eps_fn = gaussian_eps(schedule, mu, s)
-
-    def fn(x, t, context):
-        ab = schedule.alpha_bars[t]
-        eps = eps_fn(x, t, context)
-        x0 = (x - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
-        return {"eps": eps, "x0": x0, "v": jnp.sqrt(ab) * eps - jnp.sqrt(1 - ab) * x0}[prediction]
-
-    return fn
-
-
 @pytest.mark.parametrize("prediction", PREDICTIONS)
 @pytest.mark.parametrize("method", ["ddpm", "ddim"])
 def test_as_eps_samples_like_the_eps_oracle(method, prediction):
@@ -479,7 +467,7 @@ def test_as_eps_samples_like_the_eps_oracle(method, prediction):
     sched = make_schedule("linear", 100)
     kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
     ref = sample(gaussian_eps(sched), sched, jax.random.key(5), MU.shape, **kw)
-    fn = as_eps(gaussian_prediction(sched, prediction), sched, prediction)
+    fn = as_eps(gaussian_oracle(sched, MU, S, prediction), sched, prediction)
     got = sample(fn, sched, jax.random.key(5), MU.shape, **kw)
     chex.assert_trees_all_close(got, ref, atol=2e-3, rtol=1e-3)
 

@@ -294,9 +294,8 @@ def denoising_loss(
         The scalar loss (0 when the mask is all false).
 
     Raises:
-        InputError: on an unknown ``prediction``.
+        InputError: on an unknown ``prediction`` (from :func:`prediction_target`).
     """
-    _check_prediction(prediction)
     key_t, key_eps = jax.random.split(key)
     t = jax.random.randint(key_t, (x0.shape[0],), 0, schedule.num_steps, dtype=jnp.int32)
     noise = jax.random.normal(key_eps, x0.shape, x0.dtype)

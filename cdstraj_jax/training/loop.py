@@ -224,31 +224,16 @@ def _ema_init(cfg: Config, params: model.Params) -> model.Params | None:
     return jax.tree.map(jnp.copy, params)
 
 
-def check_init_from_checkpoint(which: str | None) -> None:
-    """Raises :class:`InputError` unless ``which`` (``train.init_from_checkpoint``) is ``None``
-    (the best) or one of the checkpoints a run keeps (:data:`CHECKPOINT_KINDS`)."""
-    if which not in (None, *CHECKPOINT_KINDS):
-        raise InputError(
-            None,
-            f"train.init_from_checkpoint: unknown value {which!r} "
-            f"(one of {', '.join(CHECKPOINT_KINDS)})",
-        )
+def check_choice(key: str, value: str | None, choices: tuple[str, ...]) -> None:
+    """Raises :class:`InputError` unless ``value`` (of the config key ``key``) is ``None`` (the
+    key's default) or one of ``choices``."""
+    if value not in (None, *choices):
+        raise InputError(None, f"{key}: unknown value {value!r} (one of {', '.join(choices)})")
 
 
 EARLY_STOPPING_AGAINST = ("best", "stage_best")
 """The ``train.early_stopping_against`` values: what a validation must beat to reset the
 patience count (the best so far over all stages, or the best so far in its own stage)."""
-
-
-def check_early_stopping_against(against: str | None) -> None:
-    """Raises :class:`InputError` unless ``against`` (``train.early_stopping_against``) is
-    ``None`` (``"best"``) or one of :data:`EARLY_STOPPING_AGAINST`."""
-    if against not in (None, *EARLY_STOPPING_AGAINST):
-        raise InputError(
-            None,
-            f"train.early_stopping_against: unknown value {against!r} "
-            f"(one of {', '.join(EARLY_STOPPING_AGAINST)})",
-        )
 
 
 def init_from_run(
@@ -270,7 +255,7 @@ def init_from_run(
     """
     from cdstraj_jax.evaluation.evaluate import load_run
 
-    check_init_from_checkpoint(which)
+    check_choice("train.init_from_checkpoint", which, CHECKPOINT_KINDS)
     _, pre, _ = load_run(workdir, which=which or "best")
     want = jax.tree.map(lambda x: (x.shape, x.dtype), state.params.state)
     got = jax.tree.map(lambda x: (x.shape, x.dtype), pre.state)
@@ -433,8 +418,9 @@ def train(
     t_start = time.perf_counter()
     workdir = Path(workdir)
     tc = cfg.train
-    check_init_from_checkpoint(tc.init_from_checkpoint)  # even unused, a typo is an error
-    check_early_stopping_against(tc.early_stopping_against)
+    # Even where unused (no init_from), a typo is an error.
+    check_choice("train.init_from_checkpoint", tc.init_from_checkpoint, CHECKPOINT_KINDS)
+    check_choice("train.early_stopping_against", tc.early_stopping_against, EARLY_STOPPING_AGAINST)
     against_stage = tc.early_stopping_against == "stage_best"
     ds = SampleDataset(data_dir)
     ds.check_compatible(cfg.data)
