@@ -6,6 +6,7 @@ Usage:
         [--studies mirror sumo] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
         [--pretrain-epochs MSE NLL]
         [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
+        [--finetune-set train.KEY=VALUE ...]
         [--only MODEL ...] [--write docs/results.md] [--render-only] [--block NAME]
 
 For each data set (``us101``: ``configs/ngsim.py`` on the US-101 scenes; ``urban``:
@@ -26,7 +27,9 @@ config, then trains and evaluates, on the test split:
   frames), then fine-tuned on the data set with the config's whole schedule
   (``train.init_from``), once per ``--sumo-seeds`` (default 0, 1, 2); the pre-training's own
   seed is ``--pretrain-seed`` (default 1, the seed of every pre-training in the current
-  tables), so which fine-tuning seeds are asked for never changes it;
+  tables), so which fine-tuning seeds are asked for never changes it. A ``--set`` reaches both
+  stages; a ``--finetune-set train.KEY=VALUE`` reaches the fine-tunings only (e.g. their
+  learning rate), so they start from the same cached pre-training;
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best checkpoint also leaves its per-window test errors
@@ -162,6 +165,27 @@ def run_config(base, overrides: dict):
         cfg = ablation(cfg, overrides["ablation"])
     sets = [f"{k}={v}" for k, v in overrides.items() if k.startswith("train.")]
     return override(cfg, sets)
+
+
+FINETUNE_OWN_KEYS = ("train.seed", "train.init_from")
+"""What a fine-tuning takes from its name and its pre-training, not from ``--finetune-set``."""
+
+
+def finetune_sets(args) -> list[str]:
+    """``--finetune-set`` as ``override`` strings: ``train.*`` keys other than the run's own.
+
+    Raises:
+        ValueError: not ``train.KEY=VALUE``, or a key of :data:`FINETUNE_OWN_KEYS`.
+    """
+    for item in args.finetune_set:
+        key, eq, _ = item.partition("=")
+        if not eq or not key.startswith("train.") or key in FINETUNE_OWN_KEYS:
+            raise ValueError(
+                f"--finetune-set {item}: expected train.KEY=VALUE (a training key; the model "
+                "must match the pre-training's checkpoint), not one of "
+                + ", ".join(FINETUNE_OWN_KEYS)
+            )
+    return list(args.finetune_set)
 
 
 def pretrain_config(base, args):
@@ -386,6 +410,7 @@ def run_dataset(name: str, args, meta) -> None:
 
     cfg_path, _ = DATASETS[name]
     base = load_config(str(REPO / cfg_path), args.set)
+    override(base, finetune_sets(args))  # an unknown key or bad value fails before any work
     out = Path(args.out) / name
     samples = prepare_data(name, out, base)
     for b in ("cv", "ca"):
@@ -400,8 +425,10 @@ def run_dataset(name: str, args, meta) -> None:
         cfg = run_config(base, overrides)
         pre = overrides.get("pretrain")
         pre_dir = out / "runs" / pre if pre else None
-        # What the run trains: fine-tuning starts from the pre-training's best checkpoint.
-        run_cfg = override(cfg, [f"train.init_from={pre_dir}"]) if pre else cfg
+        # What the run trains: fine-tuning starts from the pre-training's best checkpoint,
+        # with the --finetune-set keys, which the pre-training does not see.
+        fine = finetune_sets(args) if pre else []
+        run_cfg = override(cfg, [*fine, f"train.init_from={pre_dir}"]) if pre else cfg
         if is_cached(result_path, to_dict(run_cfg)):
             workdir = out / "runs" / run_name
             if (workdir / "checkpoints").exists():
@@ -428,6 +455,8 @@ def run_dataset(name: str, args, meta) -> None:
                     test_samples=samples,
                 )
         rec_meta = {**meta, "overrides": overrides, "config": to_dict(run_cfg)}
+        if fine:
+            rec_meta["finetune_sets"] = fine
         train_and_score(run_name, run_cfg, out / "runs" / run_name, samples, result_path, rec_meta)
 
 
@@ -676,18 +705,23 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
             "probable maneuver's mode), best checkpoint on validation.",
             "",
         ]
-    runs = {n: tuple(r.get("sets") or ()) for n, r in sorted(res.items()) if n not in ("cv", "ca")}
+    runs = {
+        n: tuple(f"--set {a}" for a in r.get("sets") or ())
+        + tuple(f"--finetune-set {a}" for a in r.get("finetune_sets") or ())
+        for n, r in sorted(res.items())
+        if n not in ("cv", "ca")
+    }
     distinct = set(runs.values())
     if len(distinct) == 1 and distinct != {()}:
         lines += [
             "Every run here was trained by an invocation with "
-            + ", ".join(f"`--set {a}`" for a in distinct.pop())
+            + ", ".join(f"`{a}`" for a in distinct.pop())
             + ".",
             "",
         ]
     elif len(distinct) > 1:  # runs made by invocations with different --set share this --out
         per_run = "; ".join(
-            f"{n}: " + (", ".join(f"`--set {a}`" for a in sets) if sets else "none")
+            f"{n}: " + (", ".join(f"`{a}`" for a in sets) if sets else "none")
             for n, sets in runs.items()
         )
         lines += [f"The invocations' overrides by run: {per_run}.", ""]
@@ -949,7 +983,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="seed of the SUMO pre-training (default 1: every pre-training in the current tables)",
     )
     p.add_argument("--only", nargs="*", help="run only these names (e.g. F-s0 A-s0)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config override for every run (the SUMO pre-training too)",
+    )
+    p.add_argument(
+        "--finetune-set",
+        action="append",
+        default=[],
+        metavar="train.KEY=VALUE",
+        help="a training override for the SUMO fine-tunings only, so they share the cached "
+        "pre-training (e.g. train.learning_rate=3e-4)",
+    )
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--render-only", action="store_true")
     p.add_argument(
@@ -967,6 +1015,7 @@ def main(argv=None):
     try:
         markers(args.block)  # a bad name fails (exit status 2) before any training
         experiments(args)  # so does an --only name that selects nothing
+        finetune_sets(args)  # and a --finetune-set that is not a training key
     except ValueError as e:
         p.error(str(e))
     from cdstraj_jax.errors import InputError

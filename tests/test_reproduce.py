@@ -697,3 +697,61 @@ def test_render_says_what_the_runs_differ_in_from_todays_config():
     assert drift["model.cv_lookback_frames"] == {"3": compared}
     line = next(x for x in reproduce_ngsim.render_dataset("us101", res) if "today's" in x)
     assert "with `model.cv_lookback_frames=3`, now 1;" in line
+
+
+def test_a_finetune_set_reaches_the_finetunings_and_not_the_cached_pretraining(
+    tmp_path, monkeypatch, capsys
+):
+    """``--set`` reaches both stages, so a fine-tuning-only change (its learning rate) used to
+    retrain the pre-training too; ``--finetune-set`` leaves the cached one matching."""
+    from cdstraj_jax.config import load_config, to_dict
+
+    argv = ["--studies", "sumo", "--sumo-seeds", "0", "--out", str(tmp_path), "--dataset", "us101"]
+    argv += ["--seeds", "0", "--ablations", "--only", "sumo-s0"]
+    args = reproduce_ngsim.build_parser().parse_args(
+        [*argv, "--finetune-set", "train.learning_rate=3e-4"]
+    )
+    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
+    out = tmp_path / "us101"
+    out.mkdir()
+    for b in ("cv", "ca"):
+        (out / f"{b}.json").write_text("{}")
+    pre = fake_record("sumo-pretrain", [0.9, 1.9, 2.8, 4.1, 6.5])
+    pre["config"] = to_dict(reproduce_ngsim.pretrain_config(base, args))
+    (out / "sumo-pretrain.json").write_text(json.dumps(pre))
+    trained = []
+    monkeypatch.setattr(reproduce_ngsim, "prepare_data", lambda *a: out / "samples")
+    monkeypatch.setattr(reproduce_ngsim, "prepare_sumo", lambda *a: out / "sumo-samples")
+    monkeypatch.setattr(reproduce_ngsim, "backfill_errors", lambda *a: None)
+    monkeypatch.setattr(
+        reproduce_ngsim,
+        "train_and_score",
+        lambda name, cfg, *a, **k: trained.append((name, cfg, a)),
+    )
+    reproduce_ngsim.run_dataset("us101", args, {"sets": []})
+    # the pre-training was cached (not retrained); only the fine-tuning took the key
+    assert [name for name, _, _ in trained] == ["sumo-s0"]
+    _, cfg, (workdir, _, result, meta) = trained[0]
+    assert cfg.train.learning_rate == 3e-4 and base.train.learning_rate == 1e-3
+    assert cfg.train.init_from == str(out / "runs" / "sumo-pretrain") and cfg.train.seed == 0
+    assert meta["finetune_sets"] == ["train.learning_rate=3e-4"]
+    assert meta["config"]["train"]["learning_rate"] == 3e-4
+    # the rendered table says which runs had it, and the drift line names the value
+    rec = {**fake_record("sumo-s0", [0.5, 1.0, 2.0, 3.0, 5.0]), **meta}
+    res = {"cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]), "sumo-pretrain": pre, "sumo-s0": rec}
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "sumo-pretrain: none; sumo-s0: `--finetune-set train.learning_rate=3e-4`." in text
+    assert "`train.learning_rate=0.0003` (sumo-s0), now 0.001" in text
+    # not a training key, a run's own key, or an unknown one: status 2 before any work
+    doc = tmp_path / "results.md"
+    for bad, says in (
+        ("model.embed_dim=8", "expected train.KEY=VALUE"),
+        ("train.seed=3", "expected train.KEY=VALUE"),
+        ("train.no_such_key=1", "config key 'train.no_such_key' does not exist"),
+    ):
+        trained.clear()
+        with pytest.raises(SystemExit) as e:
+            reproduce_ngsim.main([*argv, "--finetune-set", bad, "--write", str(doc)])
+        assert e.value.code == 2
+        assert says in capsys.readouterr().err.strip().splitlines()[-1]
+        assert not trained and not doc.exists()
