@@ -85,8 +85,12 @@ def test_posterior_at_t0_is_x0():
     assert float(var[0, 0]) == 0.0 and np.isfinite(float(log_var[0, 0]))
 
 
-def _gaussian_eps(schedule, mu, s):
-    """E[ε | x_t] for x_0 ~ N(mu, s²): Cov(ε, x_t)/Var(x_t) · (x_t − E x_t)."""
+def gaussian_eps(schedule, mu, s):
+    """The optimal ε for x_0 ~ N(mu, s²): E[ε | x_t] = √(1−ᾱ_t)(x_t − √ᾱ_t μ)/(ᾱ_t s² + 1 − ᾱ_t).
+
+    (x_t = √ᾱ x_0 + √(1−ᾱ) ε is jointly Gaussian with ε: Cov(ε, x_t) = √(1−ᾱ),
+    Var(x_t) = ᾱ s² + 1 − ᾱ.) ``t`` is a scalar or one step per leading axis of ``x``.
+    """
 
     def eps_fn(x, t, context):
         ab = schedule.alpha_bars[t].reshape(t.shape + (1,) * (x.ndim - t.ndim))
@@ -103,7 +107,7 @@ def test_eps_loss_of_optimal_eps_is_posterior_variance():
     expected = np.mean(1 - (1 - ab) / (ab * s**2 + 1 - ab))
     x0 = mu + s * jax.random.normal(jax.random.key(1), (4000, 2))
     keys = jax.random.split(jax.random.key(2), 50)
-    eps_fn = _gaussian_eps(SCHED, mu, s)
+    eps_fn = gaussian_eps(SCHED, mu, s)
     losses = jax.jit(jax.vmap(lambda k: eps_loss(eps_fn, SCHED, x0, k)))(keys)
     np.testing.assert_allclose(float(losses.mean()), expected, atol=0.01)
 
@@ -181,7 +185,7 @@ def gaussian_oracle(schedule, mu, s, prediction):
     y is linear in (x_0, ε) and x_t fixes one combination of them, so E[y | x_t] is the same
     combination of E[x_0 | x_t] and E[ε | x_t].
     """
-    eps_fn = _gaussian_eps(schedule, mu, s)
+    eps_fn = gaussian_eps(schedule, mu, s)
 
     def fn(x, t, context):
         ab = schedule.alpha_bars[t].reshape(t.shape + (1,) * (x.ndim - t.ndim))

@@ -22,27 +22,12 @@ from cdstraj_jax.diffusion import (
     standard_normal,
 )
 from cdstraj_jax.errors import InputError
-from tests.test_diffusion_process import gaussian_oracle
+from tests.test_diffusion_process import gaussian_eps, gaussian_oracle
 
 # Per-dimension data distribution x_0 ~ N(MU, S²) for one sample of shape (2, 4).
 MU = np.array([[1.5, -1.0, 0.0, 3.0], [0.5, 2.0, -2.5, 0.25]])
 S = np.array([[0.5, 1.0, 0.2, 2.0], [0.3, 0.8, 1.5, 0.05]])
 K = 4000  # samples: pooled over 8 dims, 32k standardised values ⇒ s.e. ≈ 0.0056 (mean, std)
-
-
-def gaussian_eps(schedule, mu=MU, s=S):
-    """The optimal ε for Gaussian data: E[ε | x_t] = √(1−ᾱ_t)(x_t − √ᾱ_t μ)/(ᾱ_t s² + 1 − ᾱ_t).
-
-    (x_t = √ᾱ x_0 + √(1−ᾱ) ε is jointly Gaussian with ε: Cov(ε, x_t) = √(1−ᾱ),
-    Var(x_t) = ᾱ s² + 1 − ᾱ.)
-    """
-    mu, s = jnp.asarray(mu, jnp.float32), jnp.asarray(s, jnp.float32)
-
-    def eps_fn(x, t, context):
-        ab = schedule.alpha_bars[t]
-        return (x - jnp.sqrt(ab) * mu) * jnp.sqrt(1 - ab) / (ab * s**2 + 1 - ab)
-
-    return eps_fn
 
 
 def exact_chain(betas, timesteps, prev, *, method, eta=0.0, mu=MU, s=S):
@@ -107,7 +92,7 @@ CASES = [
 def test_matches_exact_gaussian_chain(kind, n, method, steps, eta):
     sched = make_schedule(kind, n)
     x = sample(
-        gaussian_eps(sched),
+        gaussian_eps(sched, MU, S),
         sched,
         jax.random.key(0),
         MU.shape,
@@ -128,7 +113,7 @@ def test_reproduces_known_gaussian(method, steps):
     # (The exact discretisation bias of these configurations is below 0.5% in sd.)
     sched = make_schedule("cosine", 1000)
     x = sample(
-        gaussian_eps(sched),
+        gaussian_eps(sched, MU, S),
         sched,
         jax.random.key(1),
         MU.shape,
@@ -143,7 +128,7 @@ def test_ddim_eta1_full_equals_ddpm():
     # η = 1 with every step visited is algebraically the DDPM posterior step; both draw the
     # same noise from the same key, so they agree sample by sample, hence in distribution.
     sched = make_schedule("linear", 100)
-    eps_fn = gaussian_eps(sched)
+    eps_fn = gaussian_eps(sched, MU, S)
     kw = dict(num_samples=K, context=None)
     a = sample(eps_fn, sched, jax.random.key(2), MU.shape, method="ddpm", **kw)
     b = sample(eps_fn, sched, jax.random.key(2), MU.shape, method="ddim", eta=1.0, **kw)
@@ -245,7 +230,7 @@ def test_pytree_eps_fn_new_params_do_not_retrace():
 @pytest.mark.parametrize(("method", "steps", "eta"), [("ddpm", None, 0.0), ("ddim", 3, 0.5)])
 def test_jit_and_nonjit_agree(method, steps, eta):
     sched = make_schedule("cosine", 6)
-    eps_fn = gaussian_eps(sched)
+    eps_fn = gaussian_eps(sched, MU, S)
     kw = dict(num_samples=16, method=method, num_inference_steps=steps, eta=eta)
     jitted = sample(eps_fn, sched, jax.random.key(3), MU.shape, **kw)
     with jax.disable_jit():
@@ -256,7 +241,7 @@ def test_jit_and_nonjit_agree(method, steps, eta):
 def test_nested_jit_and_vmap_over_keys():
     # Under a user's jit, and vmapped over keys, it is the same function of the key.
     sched = make_schedule("cosine", 6)
-    eps_fn = gaussian_eps(sched)
+    eps_fn = gaussian_eps(sched, MU, S)
     kw = dict(num_samples=16, method="ddim", num_inference_steps=3, eta=0.5)
     keys = jax.random.split(jax.random.key(4), 2)
     direct = sample(eps_fn, sched, keys[1], MU.shape, **kw)
@@ -409,7 +394,7 @@ def test_clip_denoised_is_exact_where_it_does_not_bind(method):
     # The data lie within ±4 (MU ± 3.2 s at most), so a bound of 50 never binds before the
     # last steps' x̂_0 — the clipped sampler gives the same samples (same key) to float error.
     sched = make_schedule("linear", 100)
-    eps = gaussian_eps(sched)
+    eps = gaussian_eps(sched, MU, S)
     kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
     plain = sample(eps, sched, jax.random.key(3), MU.shape, **kw)
     clipped = sample(clip_denoised(eps, sched, 50.0), sched, jax.random.key(3), MU.shape, **kw)
@@ -466,7 +451,7 @@ def test_as_eps_samples_like_the_eps_oracle(method, prediction):
     # every sampler takes the same steps from the same key.
     sched = make_schedule("linear", 100)
     kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
-    ref = sample(gaussian_eps(sched), sched, jax.random.key(5), MU.shape, **kw)
+    ref = sample(gaussian_eps(sched, MU, S), sched, jax.random.key(5), MU.shape, **kw)
     fn = as_eps(gaussian_oracle(sched, MU, S, prediction), sched, prediction)
     got = sample(fn, sched, jax.random.key(5), MU.shape, **kw)
     chex.assert_trees_all_close(got, ref, atol=2e-3, rtol=1e-3)
