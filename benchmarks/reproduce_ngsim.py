@@ -410,7 +410,8 @@ def run_dataset(name: str, args, meta) -> None:
 
     cfg_path, _ = DATASETS[name]
     base = load_config(str(REPO / cfg_path), args.set)
-    override(base, finetune_sets(args))  # an unknown key or bad value fails before any work
+    fine_sets = finetune_sets(args)
+    override(base, fine_sets)  # an unknown key or bad value fails before any work
     out = Path(args.out) / name
     samples = prepare_data(name, out, base)
     for b in ("cv", "ca"):
@@ -427,7 +428,7 @@ def run_dataset(name: str, args, meta) -> None:
         pre_dir = out / "runs" / pre if pre else None
         # What the run trains: fine-tuning starts from the pre-training's best checkpoint,
         # with the --finetune-set keys, which the pre-training does not see.
-        fine = finetune_sets(args) if pre else []
+        fine = fine_sets if pre else []
         run_cfg = override(cfg, [*fine, f"train.init_from={pre_dir}"]) if pre else cfg
         if is_cached(result_path, to_dict(run_cfg)):
             workdir = out / "runs" / run_name

@@ -731,7 +731,7 @@ def test_a_finetune_set_reaches_the_finetunings_and_not_the_cached_pretraining(
     reproduce_ngsim.run_dataset("us101", args, {"sets": []})
     # the pre-training was cached (not retrained); only the fine-tuning took the key
     assert [name for name, _, _ in trained] == ["sumo-s0"]
-    _, cfg, (workdir, _, result, meta) = trained[0]
+    _, cfg, (*_, meta) = trained[0]
     assert cfg.train.learning_rate == 3e-4 and base.train.learning_rate == 1e-3
     assert cfg.train.init_from == str(out / "runs" / "sumo-pretrain") and cfg.train.seed == 0
     assert meta["finetune_sets"] == ["train.learning_rate=3e-4"]
