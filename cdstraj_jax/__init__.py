@@ -12,6 +12,8 @@ tools and the CLI start without loading JAX):
 * model: :func:`init`, :func:`apply`, :func:`predict`, :class:`Outputs`
 * training and evaluation: :func:`train`, :func:`evaluate_run`, :class:`MetricAccumulator`,
   :func:`compare_predictors` (vehicle-clustered bootstrap intervals)
+* ensembles of runs: :func:`load_predictor`, :class:`Ensemble`, :func:`predict_members`
+  (one ``vmap`` over the members' stacked parameters)
 """
 
 import importlib
@@ -43,6 +45,9 @@ _LAZY = {
     "evaluate_run": ("cdstraj_jax.evaluation.evaluate", "evaluate_run"),
     "MetricAccumulator": ("cdstraj_jax.evaluation.metrics", "MetricAccumulator"),
     "compare_predictors": ("cdstraj_jax.evaluation.evaluate", "compare_predictors"),
+    "load_predictor": ("cdstraj_jax.evaluation.evaluate", "load_predictor"),
+    "Ensemble": ("cdstraj_jax.evaluation.ensemble", "Ensemble"),
+    "predict_members": ("cdstraj_jax.evaluation.ensemble", "predict_members"),
 }
 
 

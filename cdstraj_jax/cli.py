@@ -111,8 +111,16 @@ def cmd_evaluate(args):
 
     from cdstraj_jax.evaluation.evaluate import evaluate_run
 
+    if args.ensemble and args.workdir:
+        raise InputError(None, "--workdir and --ensemble: give one run or one ensemble, not both")
+    if not (args.ensemble or args.workdir or args.baseline):
+        raise InputError(None, "evaluate needs --workdir, --ensemble or --baseline")
     result = evaluate_run(
-        args.workdir, args.data, args.split, baseline=args.baseline, **_prediction_kwargs(args)
+        args.ensemble or args.workdir,
+        args.data,
+        args.split,
+        baseline=args.baseline,
+        **_prediction_kwargs(args),
     )
     if args.json:
         print(json.dumps(result))
@@ -136,6 +144,7 @@ def cmd_compare(args):
         resamples=args.resamples,
         bootstrap_seed=args.bootstrap_seed,
         level=args.level,
+        ensemble=args.ensemble,
         **_prediction_kwargs(args),
     )
     print(json.dumps(result) if args.json else format_comparison(result))
@@ -261,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="RMSE at 1-5 s, NLL, ADE/FDE, minADE/FDE on a split")
     add_run_args(e)
     e.add_argument("--baseline", choices=("cv", "ca"), help="evaluate a physics baseline")
+    e.add_argument(
+        "--ensemble",
+        nargs="+",
+        metavar="RUN",
+        help="evaluate these runs' workdirs as one ensemble (mean point, pooled mixture)",
+    )
     _add_prediction_args(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
@@ -285,6 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_args(cp, workdir=False)  # the runs are its positional arguments
     _add_prediction_args(cp)
+    cp.add_argument(
+        "--ensemble",
+        action="store_true",
+        help="A's runs are one ensemble (mean point, pooled mixture), not seeds averaged",
+    )
     cp.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     cp.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the resampling")
     cp.add_argument("--level", type=float, default=0.95, help="coverage of the intervals")

@@ -242,3 +242,100 @@ def test_compare_refuses_what_is_neither_a_run_nor_a_baseline(run, tmp_path, cap
     assert main(["compare", str(bogus), "--data", str(run / "samples")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(bogus) in err and "config.json" in err
+
+
+# --------------------------------------------------------------------------------------------
+# Ensembles of runs (the pooling itself is tested without training in test_ensemble.py).
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def run2(run):
+    """A second member: the same tiny config at another seed, beside ``run``'s run."""
+    cfg = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, seed=1))
+    loop.train(cfg, run / "run-s1", run / "samples", progress=False)
+    return run / "run-s1"
+
+
+def test_ensemble_members_predict_together_what_each_predicts_alone(run, run2):
+    import jax
+
+    from cdstraj_jax.evaluation import ensemble as ens
+    from cdstraj_jax.evaluation.evaluate import load_predictor, predicted_batches
+
+    ds = SampleDataset(run / "samples")
+    members = [run / "run", run2]
+    cfg, stacked, steps = load_predictor(members, data=ds)
+    assert isinstance(stacked, ens.Ensemble) and stacked.size == 2 and len(steps) == 2
+    traces = ens.TRACE_COUNTS["predict_members"]
+    together = list(predicted_batches(stacked, ds, cfg, "test", jax.random.key(0)))
+    assert len(together) > 1
+    assert ens.TRACE_COUNTS["predict_members"] == traces + 1  # one compile for every batch
+    for e, workdir in enumerate(members):
+        _, params, _ = load_predictor(workdir, data=ds)
+        alone = predicted_batches(params, ds, cfg, "test", jax.random.key(0))
+        for (_, out), (_, single) in zip(together, alone, strict=True):
+            mine = ens.member(out, e)
+            np.testing.assert_allclose(mine.mu, single.mu, atol=1e-4)
+            np.testing.assert_allclose(mine.mode_log_probs, single.mode_log_probs, atol=1e-4)
+    # Another ensemble of the same architecture and size reuses the compilation.
+    _, swapped, _ = load_predictor(members[::-1], data=ds)
+    next(predicted_batches(swapped, ds, cfg, "test", jax.random.key(0)))
+    assert ens.TRACE_COUNTS["predict_members"] == traces + 1
+    # The mean point's squared error is at most the members' mean one, window by window
+    # (equal where the members agree), and below it wherever they disagree.
+    from cdstraj_jax.evaluation.evaluate import best_mode
+
+    def sq(point, batch):
+        m = np.asarray(batch["fut_mask"]) & np.asarray(batch["sample_mask"])[:, None]
+        return ((point - np.asarray(batch["fut"])) ** 2).sum(-1)[m]
+
+    both, mean_sq = [], []
+    for batch, out in together:
+        both.append(sq(ens.mean_point(out, best_mode), batch))
+        members_sq = [sq(best_mode(ens.member(out, e)), batch) for e in range(2)]
+        mean_sq.append(np.mean(members_sq, axis=0))
+    both, mean_sq = np.concatenate(both), np.concatenate(mean_sq)
+    assert np.all(both <= mean_sq + 1e-6)
+    assert np.mean(both < mean_sq - 1e-7) > 0.5
+
+
+def test_evaluate_and_compare_an_ensemble(run, run2, capsys):
+    from cdstraj_jax.evaluation.significance import format_comparison
+
+    data = ["--data", str(run / "samples"), "--split", "test"]
+    r0, r1 = str(run / "run"), str(run2)
+    assert main(["evaluate", "--ensemble", r0, r1, *data, "--json"]) == 0
+    e = json.loads(capsys.readouterr().out)
+    assert e["ensemble"] == [r0, r1] and len(e["checkpoint"]["step"]) == 2
+    assert "nbr_min_ade_m" not in e  # a min over the pooled E·K units is not one model's
+    assert all(np.isfinite(v) for v in e["rmse_m"].values()) and np.isfinite(e["nll"])
+    # One run twice is that run.
+    assert main(["evaluate", "--ensemble", r0, r0, *data, "--json"]) == 0
+    twice = json.loads(capsys.readouterr().out)
+    assert main(["evaluate", "--workdir", r0, *data, "--json"]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert twice["rmse_m"] == pytest.approx(alone["rmse_m"], rel=1e-5)
+    assert twice["nll"] == pytest.approx(alone["nll"], rel=1e-5)
+    # compare --ensemble scores A as that one predictor, against the members' mean.
+    args = ["compare", r0, r1, "--ensemble", "--against", r0, r1, *data, "--resamples", "50"]
+    assert main([*args, "--json"]) == 0
+    c = json.loads(capsys.readouterr().out)
+    assert c["ensemble"] is True
+    for h, v in c["horizons"].items():
+        if v is not None:
+            assert v["rmse_a_m"] == pytest.approx(e["rmse_m"][h], rel=1e-5), h
+    text = format_comparison(c)
+    assert text.startswith(f"A: ensemble of 2: {r0}, {r1}\nB: mean of 2: {r0}, {r1}\n")
+    # Bad input: one line, exit status 2.
+    bogus = str(run / "nope")
+    for bad, needle in (
+        (["evaluate", "--ensemble", r0, *data], "two runs or more"),
+        (["evaluate", "--ensemble", r0, r1, "--workdir", r0, *data], "not both"),
+        (["evaluate", "--ensemble", r0, bogus, *data], bogus),
+        (["compare", r0, "--ensemble", *data], "two training runs or more"),
+        (["compare", r0, "cv", "--ensemble", *data], "two training runs or more"),
+    ):
+        assert main(bad) == 2, bad
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err, (bad, err)

@@ -6,13 +6,17 @@ most probable maneuver's mode (``argmax_m P(lat) P(lon)``), as in the CS-LSTM / 
 expected squared error under the predicted distribution, so the RMSE-optimal choice when the
 maneuver is uncertain (it is not the paper's protocol; tables say which one they use). NLL is
 the per-step mixture over all modes (:mod:`cdstraj_jax.evaluation.metrics`) either way.
+
+Wherever a run's workdir is taken, a sequence of workdirs is an ensemble of those runs
+(:mod:`cdstraj_jax.evaluation.ensemble`): the mean of the members' points, the NLL of their
+pooled mixture.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import jax
@@ -22,6 +26,7 @@ import numpy as np
 from cdstraj_jax.config import Config, from_dict
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.errors import InputError
+from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.baselines import BASELINES, baseline_predict
 from cdstraj_jax.evaluation.metrics import MetricAccumulator
 from cdstraj_jax.models import cdstraj as model
@@ -68,20 +73,24 @@ def predicted_batches(
     """Yields ``(batch, outputs)`` over ``split`` in file order (padded batches).
 
     Batch ``i`` is predicted with ``fold_in(key, i)``, so the same key gives the same
-    predictions in :func:`evaluate_points` and :func:`predictor_errors`.
+    predictions in :func:`evaluate_points` and :func:`predictor_errors`. For an
+    :class:`~cdstraj_jax.evaluation.ensemble.Ensemble` the outputs are the members', stacked
+    (:func:`~cdstraj_jax.evaluation.ensemble.predict_members`).
     """
     bs = batch_size or cfg.train.eval_batch_size
+    predict = ens.predict_members if isinstance(params, ens.Ensemble) else model.predict
     for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
         if max_batches is not None and i >= max_batches:
             break
-        out = model.predict(
+        out = predict(
             params,
             batch,
             jax.random.fold_in(key, i),
             num_samples=num_samples,
             method=method,
             num_inference_steps=num_inference_steps,
-            return_units=True,
+            # an ensemble reports no neighbour metrics (module docstring), so keeps no units
+            return_units=predict is model.predict,
         )
         yield batch, out
 
@@ -108,6 +117,8 @@ def evaluate_points(
     minADE/minFDE are the same in each.
 
     Args:
+        params: a run's parameters, or an :class:`~cdstraj_jax.evaluation.ensemble.Ensemble`
+            (scored by its mean point and pooled mixture; no neighbour metrics).
         key: split per batch by ``fold_in``; the same key gives the same metrics.
         points: the point predictions to score, keys of :data:`POINTS`.
         num_samples, method, num_inference_steps: the diffusion's K, sampler and steps.
@@ -139,6 +150,9 @@ def evaluate_points(
         batch_size=batch_size,
         max_batches=max_batches,
     ):
+        members = out if isinstance(params, ens.Ensemble) else None
+        if members is not None:
+            out = ens.pool(members)
         nll = np.asarray(point_nll(out, jnp.asarray(batch["fut"])))
         lat_pred = lon_pred = None
         if out.lat_log_probs is not None:
@@ -150,7 +164,7 @@ def evaluate_points(
             mask = np.asarray(batch["nbr_fut_mask"]) & np.asarray(out.nbr_pred_mask)[..., None]
         for p, acc in accs.items():
             acc.add(
-                pred=POINTS[p](out),
+                pred=POINTS[p](out) if members is None else ens.mean_point(members, POINTS[p]),
                 fut=batch["fut"],
                 fut_mask=batch["fut_mask"],
                 sample_mask=batch["sample_mask"],
@@ -271,8 +285,30 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDat
         ck.close()
 
 
+def load_predictor(
+    workdir: str | os.PathLike | Sequence[str | os.PathLike],
+    *,
+    which: str = "best",
+    data: SampleDataset | None = None,
+):
+    """``(cfg, params, step)`` of a run (:func:`load_run`), or of an ensemble of runs when
+    ``workdir`` is a sequence: then ``params`` is an
+    :class:`~cdstraj_jax.evaluation.ensemble.Ensemble`, ``cfg`` the first member's and ``step``
+    the members' steps, as a list.
+
+    Raises:
+        InputError: a workdir that is not a run, incompatible data, or members of different
+            architectures (:func:`~cdstraj_jax.evaluation.ensemble.stack`).
+    """
+    if isinstance(workdir, str | os.PathLike):
+        return load_run(workdir, which=which, data=data)
+    loaded = [load_run(w, which=which, data=data) for w in workdir]
+    stacked = ens.stack([params for _, params, _ in loaded], workdir)
+    return loaded[0][0], stacked, [step for _, _, step in loaded]
+
+
 def evaluate_run(
-    workdir: str | os.PathLike,
+    workdir: str | os.PathLike | Sequence[str | os.PathLike],
     data_dir: str | os.PathLike,
     split: str = "test",
     *,
@@ -289,7 +325,9 @@ def evaluate_run(
 
     ``point`` picks the model's point prediction (:data:`POINTS`); baselines have one. With
     ``points``, the run is scored at each of them from one prediction pass
-    (:func:`evaluate_points`) and the result is ``{point: metrics}``.
+    (:func:`evaluate_points`) and the result is ``{point: metrics}``. A sequence of workdirs
+    is scored as one ensemble (:func:`load_predictor`); its result names the members
+    (``ensemble``) and their checkpoint steps.
     """
     ds = SampleDataset(data_dir)
     if baseline is not None:
@@ -299,7 +337,8 @@ def evaluate_run(
         ds.check_compatible(cfg.data)
         result = evaluate_baseline(baseline, ds, cfg, split)
         return {**result, "model": baseline, "split": split}
-    cfg, params, step = load_run(workdir, which=which, data=ds)
+    cfg, params, step = load_predictor(workdir, which=which, data=ds)
+    members = {"ensemble": list(params.runs)} if isinstance(params, ens.Ensemble) else {}
     results = evaluate_points(
         params,
         ds,
@@ -319,6 +358,7 @@ def evaluate_run(
             "point": p,
             "checkpoint": {"which": which, "step": step},
             "split": split,
+            **members,
         }
         for p, r in results.items()
     }
@@ -326,7 +366,7 @@ def evaluate_run(
 
 
 def predictor_errors(
-    predictor: str,
+    predictor: str | Sequence[str],
     ds: SampleDataset,
     split: str,
     *,
@@ -338,7 +378,8 @@ def predictor_errors(
     num_inference_steps: int | None = None,
 ):
     """Per-window errors (:class:`~cdstraj_jax.evaluation.significance.PointErrors`) of a
-    predictor: a physics baseline's name (``cv``, ``ca``) or a training run's workdir.
+    predictor: a physics baseline's name (``cv``, ``ca``), a training run's workdir, or a
+    sequence of workdirs, scored as one ensemble (:func:`load_predictor`).
 
     A run is predicted as :func:`evaluate_run` predicts it (key ``jax.random.key(seed)``,
     folded per batch), so its RMSE is the one ``cdstraj evaluate`` prints with that seed.
@@ -348,16 +389,19 @@ def predictor_errors(
     """
     from cdstraj_jax.evaluation.significance import collect_errors
 
-    if predictor in BASELINES:
+    single = isinstance(predictor, str | os.PathLike)
+    if single and predictor in BASELINES:
         return collect_errors(baseline_batches(predictor, ds, Config(data=ds.data_config), split))
     if point not in POINTS:
         raise InputError(None, f"--point {point}: unknown (known: {', '.join(POINTS)})")
-    if not (Path(predictor) / "config.json").exists():
-        raise InputError(
-            predictor,
-            f"neither a baseline ({', '.join(BASELINES)}) nor a training workdir (no config.json)",
-        )
-    cfg, params, _ = load_run(predictor, which=which, data=ds)
+    for run in [predictor] if single else predictor:
+        if not (Path(run) / "config.json").exists():
+            raise InputError(
+                run,
+                f"neither a baseline ({', '.join(BASELINES)}) nor a training workdir "
+                "(no config.json)",
+            )
+    cfg, params, _ = load_predictor(predictor, which=which, data=ds)
     batches = predicted_batches(
         params,
         ds,
@@ -368,6 +412,8 @@ def predictor_errors(
         method=method,
         num_inference_steps=num_inference_steps,
     )
+    if isinstance(params, ens.Ensemble):
+        return collect_errors((b, ens.mean_point(out, POINTS[point])) for b, out in batches)
     return collect_errors((b, POINTS[point](out)) for b, out in batches)
 
 
@@ -380,6 +426,7 @@ def compare_predictors(
     resamples: int = 2000,
     bootstrap_seed: int = 0,
     level: float = 0.95,
+    ensemble: bool = False,
     **predict_kwargs,
 ) -> dict:
     """What ``cdstraj compare`` prints: A against B on the same windows, with vehicle-clustered
@@ -389,6 +436,8 @@ def compare_predictors(
         a, b: each a baseline's name (``cv``, ``ca``) or a training run's workdir, or a list
             of them (e.g. a model's seeds), whose RMSEs are averaged.
         resamples, bootstrap_seed, level: the bootstrap's resamples, seed and coverage.
+        ensemble: ``a``'s runs are one ensemble (:func:`load_predictor`), not a group
+            whose RMSEs are averaged.
         **predict_kwargs: ``which``, ``seed``, ``point``, ``num_samples``, ``method`` and
             ``num_inference_steps`` of :func:`predictor_errors`, for the runs.
     """
@@ -398,7 +447,13 @@ def compare_predictors(
     ds = SampleDataset(data_dir)
     # Runs share the sampling seed on purpose (common random numbers, as separate
     # ``cdstraj evaluate --seed`` calls would): the comparison is of the models, not the draws.
-    errors = [[predictor_errors(x, ds, split, **predict_kwargs) for x in side] for side in (a, b)]
+    if ensemble:
+        if len(a) < 2 or any(x in BASELINES for x in a):
+            raise InputError(None, f"--ensemble needs two training runs or more, got {a}")
+        errors = [[predictor_errors(a, ds, split, **predict_kwargs)]]
+    else:
+        errors = [[predictor_errors(x, ds, split, **predict_kwargs) for x in a]]
+    errors.append([predictor_errors(x, ds, split, **predict_kwargs) for x in b])
     result = compare(
         *errors,
         jax.random.key(bootstrap_seed),
@@ -406,4 +461,4 @@ def compare_predictors(
         num_resamples=resamples,
         level=level,
     )
-    return {"a": a, "b": b, "split": split, **result}
+    return {"a": a, "b": b, "split": split, "ensemble": ensemble, **result}

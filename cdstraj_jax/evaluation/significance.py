@@ -306,8 +306,11 @@ def format_comparison(result: dict) -> str:
     """The text ``cdstraj compare`` prints: one row per horizon."""
     pct = int(round(100 * result["level"]))
     side = lambda x: x[0] if len(x) == 1 else f"mean of {len(x)}: {', '.join(x)}"  # noqa: E731
+    ens = result.get("ensemble")
     lines = [
-        f"A: {side(result['a'])}",
+        f"A: ensemble of {len(result['a'])}: {', '.join(result['a'])}"
+        if ens
+        else f"A: {side(result['a'])}",
         f"B: {side(result['b'])}",
         f"{result['split']} split: {result['windows']} windows of {result['clusters']} vehicles; "
         f"{result['resamples']} resamples of vehicles, {pct} % intervals",

@@ -1,0 +1,218 @@
+"""Ensembles of trained runs: the members' parameters stacked, one ``vmap``-ped prediction.
+
+An ensemble of ``E`` runs of one architecture (typically the seeds of a recipe) is a single
+PyTree whose parameter leaves carry a leading member axis ``[E, ...]``. Its prediction is
+``vmap`` of :func:`cdstraj_jax.models.cdstraj.apply` over that axis under one ``jit``, so the
+members are predicted together, with one compilation, the way the model's ``K`` diffusion
+units are.
+
+What an ensemble predicts (deep ensembles; Lakshminarayanan et al., 2017):
+
+* **the point**, which RMSE, ADE and FDE score, is the mean of the members' points,
+  ``ŷ = (1/E) Σ_e ŷ_e`` (each ``ŷ_e`` is the member's most probable mode, or its mixture
+  mean under ``point="mean"``). Averaging is the RMSE-optimal combination of equally good
+  point predictions: by Jensen, each window's squared error is at most the members' mean one.
+* **the distribution**, which NLL scores, is the uniform mixture of the members' mixtures,
+  ``p(y) = (1/E) Σ_e Σ_m P_e(m) N₂(y | μ_em, Σ_em)``: ``E · M`` components with
+  ``log P = log P_e(m) − log E`` (:func:`pool`). Its mixture mean is the mean of the members'
+  mixture means, so under ``point="mean"`` the two views agree.
+* **the maneuver** is the argmax of the members' mean class probabilities.
+
+Every member is predicted with the same key, the key its own ``cdstraj evaluate --seed S``
+draws with, so member ``e`` inside an ensemble predicts what it predicts alone (common random
+numbers). The neighbours' minADE/minFDE are not reported for an ensemble: a minimum over the
+pooled ``E · K`` units is not comparable with one model's minimum over ``K``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cdstraj_jax.config import Config
+from cdstraj_jax.errors import InputError
+from cdstraj_jax.models import cdstraj as model
+
+SHARED_SECTIONS = ("data", "model", "diffusion")
+"""The config sections every member must share: what the network and its inputs are."""
+
+TRACE_COUNTS = {"predict_members": 0}
+"""How often :func:`predict_members`' jitted body was traced (a test proves no recompile)."""
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["runs"])
+@dataclasses.dataclass(frozen=True)
+class Ensemble:
+    """The members of an ensemble, stacked (a PyTree).
+
+    Attributes:
+        params: :class:`~cdstraj_jax.models.cdstraj.Params` whose leaves are ``[E, ...]``;
+            its config holds the members' shared :data:`SHARED_SECTIONS` and the default
+            ``train`` section and name.
+        runs: the members' workdirs, in member order (static metadata).
+    """
+
+    params: model.Params
+    runs: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        """``E``, the number of members."""
+        return len(self.runs)
+
+    @property
+    def config(self) -> Config:
+        return self.params.config
+
+
+def stack(members: Sequence[model.Params], runs: Sequence[str | os.PathLike]) -> Ensemble:
+    """Stacks the members' parameters into one :class:`Ensemble`.
+
+    Args:
+        members: each member's parameters (from :func:`cdstraj_jax.evaluation.evaluate.load_run`).
+        runs: their workdirs, for the record and for error messages.
+
+    Raises:
+        InputError: fewer than two members, or a member whose data, model or diffusion
+            config differs from the first member's (named by section and key).
+    """
+    runs = tuple(os.fspath(r) for r in runs)
+    if len(members) < 2 or len(members) != len(runs):
+        raise InputError(None, f"an ensemble needs two runs or more, got {len(members)}")
+    first = members[0].config
+    for p, run in zip(members[1:], runs[1:], strict=True):
+        for section in SHARED_SECTIONS:
+            a, b = getattr(first, section), getattr(p.config, section)
+            if a != b:
+                key = next(
+                    f.name
+                    for f in dataclasses.fields(a)
+                    if getattr(a, f.name) != getattr(b, f.name)
+                )
+                raise InputError(
+                    run,
+                    f"{section}.{key} = {getattr(b, key)!r}, but the ensemble's first run "
+                    f"{runs[0]} has {getattr(a, key)!r}: members must share the "
+                    f"{', '.join(SHARED_SECTIONS)} config",
+                )
+    # The members differ only in ``train`` (seed, init_from, ...) and name, which inference
+    # never reads. Dropping them from the static config makes every ensemble of one
+    # architecture and size the same program, whichever runs it holds.
+    shared = Config(**{s: getattr(first, s) for s in SHARED_SECTIONS})
+    states = [p.state for p in members]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    return Ensemble(params=model.Params(state=stacked, config=shared), runs=runs)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("num_samples", "method", "num_inference_steps", "eta", "return_units"),
+)
+def _predict_members(
+    params, batch, key, *, num_samples, method, num_inference_steps, eta, return_units
+):
+    TRACE_COUNTS["predict_members"] += 1
+
+    def one(params):
+        return model.apply(
+            params,
+            batch,
+            key=key,
+            train=False,
+            num_samples=num_samples,
+            method=method,
+            num_inference_steps=num_inference_steps,
+            eta=eta,
+            return_units=return_units,
+        )
+
+    return jax.vmap(one)(params)
+
+
+def predict_members(
+    ensemble: Ensemble,
+    batch: dict,
+    key: jax.Array,
+    *,
+    num_samples: int | None = None,
+    method: str | None = None,
+    num_inference_steps: int | None = None,
+    eta: float | None = None,
+    return_units: bool = False,
+) -> model.Outputs:
+    """Every member's prediction of ``batch``, in one jitted ``vmap``.
+
+    Arguments as :func:`cdstraj_jax.models.cdstraj.predict`; every member uses ``key``.
+
+    Returns:
+        :class:`~cdstraj_jax.models.cdstraj.Outputs` with a leading member axis on every
+        array (``mu``: ``[E, B, M, F, 2]`` metres, ``mode_log_probs``: ``[E, B, M]``, ...).
+    """
+    # Only the parameters are traced: the members' names are not part of the program, so
+    # another ensemble of the same architecture and size reuses the compilation.
+    return _predict_members(
+        ensemble.params,
+        model.model_inputs(batch),
+        key,
+        num_samples=num_samples,
+        method=method,
+        num_inference_steps=num_inference_steps,
+        eta=None if eta is None else float(eta),
+        return_units=return_units,
+    )
+
+
+def member(outputs: model.Outputs, e: int) -> model.Outputs:
+    """Member ``e``'s :class:`~cdstraj_jax.models.cdstraj.Outputs` of a stacked prediction."""
+    return jax.tree.map(lambda x: x[e], outputs)
+
+
+def _log_mean(log_p: jax.Array) -> jax.Array:
+    """``log (1/E) Σ_e exp(log_p[e])`` over the leading axis."""
+    return jax.nn.logsumexp(log_p, axis=0) - jnp.log(log_p.shape[0])
+
+
+def pool(outputs: model.Outputs) -> model.Outputs:
+    """The ensemble's predictive distribution: the uniform mixture of the members' mixtures.
+
+    Args:
+        outputs: stacked, from :func:`predict_members` (``mu``: ``[E, B, M, F, 2]``).
+
+    Returns:
+        :class:`~cdstraj_jax.models.cdstraj.Outputs` of ``E · M`` modes, member-major
+        (``mu``: ``[B, E·M, F, 2]``; ``mode_log_probs = log P_e(m) − log E``), the maneuver
+        log-probabilities the log of the members' mean probabilities, and no neighbour parts.
+    """
+
+    def modes(x):  # [E, B, M, ...] -> [B, E·M, ...]
+        x = jnp.moveaxis(x, 0, 1)
+        return x.reshape(x.shape[0], -1, *x.shape[3:])
+
+    e = outputs.mu.shape[0]
+    return model.Outputs(
+        mode_log_probs=modes(outputs.mode_log_probs) - jnp.log(e),
+        lat_log_probs=None if outputs.lat_log_probs is None else _log_mean(outputs.lat_log_probs),
+        lon_log_probs=None if outputs.lon_log_probs is None else _log_mean(outputs.lon_log_probs),
+        mu=modes(outputs.mu),
+        sigma=modes(outputs.sigma),
+        rho=modes(outputs.rho),
+    )
+
+
+def mean_point(outputs: model.Outputs, point_fn) -> np.ndarray:
+    """``[B, F, 2]`` ``(1/E) Σ_e point_fn(member e)``, metres: the ensemble's point prediction.
+
+    Args:
+        outputs: stacked, from :func:`predict_members`.
+        point_fn: one member's point prediction, e.g.
+            :func:`cdstraj_jax.evaluation.evaluate.best_mode`.
+    """
+    e = outputs.mu.shape[0]
+    points = [np.asarray(point_fn(member(outputs, i)), np.float64) for i in range(e)]
+    return np.mean(points, axis=0).astype(np.float32)
