@@ -118,20 +118,17 @@ def _predict_members(
     params, batch, key, *, num_samples, method, num_inference_steps, eta, return_units
 ):
     TRACE_COUNTS["predict_members"] += 1
-
-    def one(params):
-        return model.apply(
-            params,
-            batch,
-            key=key,
-            train=False,
-            num_samples=num_samples,
-            method=method,
-            num_inference_steps=num_inference_steps,
-            eta=eta,
-            return_units=return_units,
-        )
-
+    one = functools.partial(
+        model.apply,
+        batch=batch,
+        key=key,
+        train=False,
+        num_samples=num_samples,
+        method=method,
+        num_inference_steps=num_inference_steps,
+        eta=eta,
+        return_units=return_units,
+    )
     return jax.vmap(one)(params)
 
 
