@@ -2,11 +2,15 @@
 
 Usage:
     python benchmarks/train_step.py [--config configs/ngsim.py] [--batch 64]
-        [--infer-batch 256] [--steps 20] [--json]
+        [--infer-batch 256] [--steps 20] [--ensemble 3] [--json]
 
 Batches come from the bundled SUMO data windowed with the config's data section. Reports the
 compile time, training samples/s (one jitted, donated step of the NLL stage, the more
 expensive one) and inference samples/s (``predict`` with the config's K units and sampler).
+With ``--ensemble E`` it also times an ensemble of E models of the config (independently
+initialised) on the inference batch: one jitted ``vmap`` over their stacked parameters
+(:func:`cdstraj_jax.evaluation.ensemble.predict_members`, as ``cdstraj evaluate --ensemble``
+runs) against E ``predict`` calls in a loop.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from cdstraj_jax.config import Config, load_config, override
 from cdstraj_jax.data.bundled import bundled_tracks_path
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.pipeline import make_windows
+from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.models import cdstraj as model
 from cdstraj_jax.training import loop
 
@@ -46,6 +51,39 @@ def bundled_samples(cfg: Config):
         yield SampleDataset(os.path.join(tmp, "s"))
 
 
+def _best_of(fn, repeats: int = 3) -> float:
+    """The fastest of ``repeats`` calls of ``fn`` (its result blocked on), seconds."""
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(i))
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def time_ensemble(cfg: Config, batch: dict, members: int, key: jax.Array) -> dict:
+    """Seconds to predict ``batch`` with ``members`` models: vmapped together, and one by one.
+
+    Both draw each member's units with the same keys, so they compute the same predictions.
+    """
+    params = [model.init(jax.random.key(100 + e), cfg) for e in range(members)]
+    stacked = ens.stack(params, [f"init-{e}" for e in range(members)])
+    t0 = time.perf_counter()
+    jax.block_until_ready(ens.predict_members(stacked, batch, key).mu)
+    compile_s = time.perf_counter() - t0
+    vmap_s = _best_of(lambda i: ens.predict_members(stacked, batch, jax.random.fold_in(key, i)).mu)
+    loop_s = _best_of(
+        lambda i: [model.predict(p, batch, jax.random.fold_in(key, i)).mu for p in params]
+    )
+    return {
+        "ensemble_members": members,
+        "ensemble_vmap_s": vmap_s,
+        "ensemble_loop_s": loop_s,
+        "ensemble_vmap_samples_per_s": len(batch["hist"]) / vmap_s,
+        "ensemble_compile_s": compile_s,
+    }
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", help="config file (default: Config(), the paper's sizes)")
@@ -53,6 +91,7 @@ def main():
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--infer-batch", type=int, default=256)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--ensemble", type=int, default=0, help="also time an ensemble of E models")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     cfg = benchmark_config(args.config, args.set, args.batch)
@@ -99,11 +138,14 @@ def main():
         "infer_compile_s": compile_infer,
         "loss": float(np.asarray(m["loss"])),
     }
+    if args.ensemble > 1:
+        result.update(time_ensemble(cfg, infer_batch, args.ensemble, key))
     if args.json:
         print(json.dumps(result))
     else:
+        w = max(map(len, result))
         for k, v in result.items():
-            print(f"{k:>22}: {v:.4g}" if isinstance(v, float) else f"{k:>22}: {v}")
+            print(f"{k:>{w}}: {v:.4g}" if isinstance(v, float) else f"{k:>{w}}: {v}")
 
 
 if __name__ == "__main__":
