@@ -111,8 +111,9 @@ def cmd_evaluate(args):
 
     from cdstraj_jax.evaluation.evaluate import evaluate_run
 
-    if args.ensemble and args.workdir:
-        raise InputError(None, "--workdir and --ensemble: give one run or one ensemble, not both")
+    if args.ensemble and (args.workdir or args.baseline):
+        other = "--workdir" if args.workdir else "--baseline"
+        raise InputError(None, f"{other} and --ensemble: give one predictor, not both")
     if not (args.ensemble or args.workdir or args.baseline):
         raise InputError(None, "evaluate needs --workdir, --ensemble or --baseline")
     result = evaluate_run(

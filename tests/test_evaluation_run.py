@@ -251,8 +251,12 @@ def test_compare_refuses_what_is_neither_a_run_nor_a_baseline(run, tmp_path, cap
 
 @pytest.fixture(scope="module")
 def run2(run):
-    """A second member: the same tiny config at another seed, beside ``run``'s run."""
-    cfg = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, seed=1))
+    """A second member: the same tiny config at another seed, beside ``run``'s run (saved at
+    the epochs' ends only: the periodic checkpoints cost time and no ensemble reads them)."""
+    train = dataclasses.replace(
+        CFG.train, seed=1, checkpoint_every_steps=10_000, log_every_steps=10_000
+    )
+    cfg = dataclasses.replace(CFG, train=train)
     loop.train(cfg, run / "run-s1", run / "samples", progress=False)
     return run / "run-s1"
 
@@ -332,6 +336,7 @@ def test_evaluate_and_compare_an_ensemble(run, run2, capsys):
     for bad, needle in (
         (["evaluate", "--ensemble", r0, *data], "two runs or more"),
         (["evaluate", "--ensemble", r0, r1, "--workdir", r0, *data], "not both"),
+        (["evaluate", "--ensemble", r0, r1, "--baseline", "cv", *data], "--baseline and"),
         (["evaluate", "--ensemble", r0, bogus, *data], bogus),
         (["compare", r0, "--ensemble", *data], "two training runs or more"),
         (["compare", r0, "cv", "--ensemble", *data], "two training runs or more"),

@@ -10,8 +10,8 @@ What an ensemble predicts (deep ensembles; Lakshminarayanan et al., 2017):
 
 * **the point**, which RMSE, ADE and FDE score, is the mean of the members' points,
   ``ŷ = (1/E) Σ_e ŷ_e`` (each ``ŷ_e`` is the member's most probable mode, or its mixture
-  mean under ``point="mean"``). Averaging is the RMSE-optimal combination of equally good
-  point predictions: by Jensen, each window's squared error is at most the members' mean one.
+  mean under ``point="mean"``). By Jensen each window's squared error is then at most the
+  members' mean one, lower by their spread ``(1/E) Σ_e |ŷ_e − ŷ|²``.
 * **the distribution**, which NLL scores, is the uniform mixture of the members' mixtures,
   ``p(y) = (1/E) Σ_e Σ_m P_e(m) N₂(y | μ_em, Σ_em)``: ``E · M`` components with
   ``log P = log P_e(m) − log E`` (:func:`pool`). Its mixture mean is the mean of the members'
