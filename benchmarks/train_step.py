@@ -134,12 +134,9 @@ def main():
     out = model.predict(state.params, infer_batch, key)
     jax.block_until_ready(out.mu)
     compile_infer = time.perf_counter() - t0
-    times = []
-    for i in range(3):
-        t0 = time.perf_counter()
-        out = model.predict(state.params, infer_batch, jax.random.fold_in(key, i))
-        jax.block_until_ready(out.mu)
-        times.append(time.perf_counter() - t0)
+    infer_s = _best_of(
+        lambda i: model.predict(state.params, infer_batch, jax.random.fold_in(key, i)).mu
+    )
     result = {
         "config": cfg.name,
         "params": model.param_count(state.params),
@@ -151,8 +148,8 @@ def main():
         "infer_batch": args.infer_batch,
         "infer_units": cfg.diffusion.num_units,
         "infer_sampler": f"{cfg.diffusion.sampler}-{cfg.diffusion.sampler_steps}",
-        "infer_s": min(times),
-        "infer_samples_per_s": args.infer_batch / min(times),
+        "infer_s": infer_s,
+        "infer_samples_per_s": args.infer_batch / infer_s,
         "infer_compile_s": compile_infer,
         "loss": float(np.asarray(m["loss"])),
     }

@@ -14,6 +14,7 @@ pooled mixture.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -55,6 +56,15 @@ def mixture_mean(outputs: model.Outputs) -> np.ndarray:
 
 POINTS = {"mode": best_mode, "mean": mixture_mean}
 """The point predictions RMSE/ADE/FDE can score (``point=``)."""
+
+
+def point_fn(params, point: str):
+    """The function from :func:`predicted_batches`' outputs to the ``[B, F, 2]`` point that
+    ``point`` (a key of :data:`POINTS`) scores: one model's, or for an
+    :class:`~cdstraj_jax.evaluation.ensemble.Ensemble` the mean of its members'."""
+    if isinstance(params, ens.Ensemble):
+        return functools.partial(ens.mean_point, point_fn=POINTS[point])
+    return POINTS[point]
 
 
 def predicted_batches(
@@ -138,6 +148,7 @@ def evaluate_points(
             f"--point {unknown[0] if unknown else '(none)'}: unknown (known: {', '.join(POINTS)})",
         )
     accs = {p: MetricAccumulator(cfg.data.fut_len, cfg.data.sample_hz) for p in points}
+    point_fns = {p: point_fn(params, p) for p in points}
     for batch, out in predicted_batches(
         params,
         ds,
@@ -150,9 +161,9 @@ def evaluate_points(
         batch_size=batch_size,
         max_batches=max_batches,
     ):
-        members = out if isinstance(params, ens.Ensemble) else None
-        if members is not None:
-            out = ens.pool(members)
+        preds = {p: fn(out) for p, fn in point_fns.items()}
+        if isinstance(params, ens.Ensemble):
+            out = ens.pool(out)  # the distribution NLL and the maneuvers are scored on
         nll = np.asarray(point_nll(out, jnp.asarray(batch["fut"])))
         lat_pred = lon_pred = None
         if out.lat_log_probs is not None:
@@ -164,7 +175,7 @@ def evaluate_points(
             mask = np.asarray(batch["nbr_fut_mask"]) & np.asarray(out.nbr_pred_mask)[..., None]
         for p, acc in accs.items():
             acc.add(
-                pred=POINTS[p](out) if members is None else ens.mean_point(members, POINTS[p]),
+                pred=preds[p],
                 fut=batch["fut"],
                 fut_mask=batch["fut_mask"],
                 sample_mask=batch["sample_mask"],
@@ -412,9 +423,8 @@ def predictor_errors(
         method=method,
         num_inference_steps=num_inference_steps,
     )
-    if isinstance(params, ens.Ensemble):
-        return collect_errors((b, ens.mean_point(out, POINTS[point])) for b, out in batches)
-    return collect_errors((b, POINTS[point](out)) for b, out in batches)
+    fn = point_fn(params, point)
+    return collect_errors((b, fn(out)) for b, out in batches)
 
 
 def compare_predictors(
