@@ -44,9 +44,14 @@ def benchmark_config(path: str | None, sets: list[str], batch: int) -> Config:
 @contextlib.contextmanager
 def bundled_samples(cfg: Config):
     """The bundled SUMO tracks windowed with ``cfg``'s data section, a ``t0`` every 10 base
-    frames, as a :class:`SampleDataset` in a temporary directory (removed on exit)."""
+    frames, as a :class:`SampleDataset` in a temporary directory (removed on exit).
+
+    The scenes are split by the hashed fractions: a config's ``data.split_scenes`` (as in
+    ``configs/ngsim.py``) names its own dataset's scenes, not the SUMO ones, and a throughput
+    benchmark needs only batches of the right shape.
+    """
     with tempfile.TemporaryDirectory() as tmp:
-        data = override(cfg, ["data.t0_stride=10"]).data
+        data = override(cfg, ["data.t0_stride=10", "data.split_scenes=null"]).data
         make_windows(bundled_tracks_path(), os.path.join(tmp, "s"), data)
         yield SampleDataset(os.path.join(tmp, "s"))
 

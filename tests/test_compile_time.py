@@ -50,3 +50,18 @@ def test_compile_time_reports_the_four_pieces(capsys, monkeypatch):
     assert pieces["optimizer"]["while_loops"] == 0
     assert pieces["gradient"]["hlo_instructions"] > pieces["forward"]["hlo_instructions"]
     assert pieces["step"]["hlo_instructions"] > pieces["gradient"]["hlo_instructions"]
+
+
+def test_benchmark_batches_come_from_a_config_with_its_own_split_list():
+    # configs/ngsim.py lists the US-101 scenes by name; the benchmarks window the bundled SUMO
+    # scenes, which that list does not name, and used to stop with "not assigned".
+    from train_step import bundled_samples
+
+    from cdstraj_jax.config import load_config
+
+    cfg = load_config(str(REPO / "configs" / "ngsim.py"), [])
+    assert cfg.data.split_scenes is not None
+    with bundled_samples(cfg) as ds:
+        assert ds.num_samples("train") > 0
+        batch = next(ds.batches("train", 4, seed=0))
+    assert batch["hist"].shape[0] == 4 and batch["hist"].shape[-2:] == (cfg.data.hist_len, 2)
