@@ -3,7 +3,7 @@
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E G] [--ablation-seeds 0]
-        [--studies mirror sumo] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
+        [--studies mirror sumo ensemble] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
         [--pretrain-epochs MSE NLL]
         [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
         [--finetune-set train.KEY=VALUE ...]
@@ -30,6 +30,11 @@ config, then trains and evaluates, on the test split:
   tables), so which fine-tuning seeds are asked for never changes it. A ``--set`` reaches both
   stages; a ``--finetune-set train.KEY=VALUE`` reaches the fine-tunings only (e.g. their
   learning rate), so they start from the same cached pre-training;
+* ``F-ens`` and ``sumo-ens`` (``--studies ensemble``): the ``--seeds`` (``--sumo-seeds``) runs
+  of a group scored as one predictor (:mod:`cdstraj_jax.evaluation.ensemble`: the mean of the
+  members' points, the uniform mixture of their mixtures for the NLL), trained nothing; a
+  group of fewer than two seeds has none. It is rescored when a member's record changes, and
+  ``--only`` selects it by name (``--only sumo-ens`` scores the cached members);
 * the constant-velocity and constant-acceleration baselines.
 
 Every run's best checkpoint also leaves its per-window test errors
@@ -143,7 +148,7 @@ def experiments(args) -> list[tuple[str, dict]]:
     if args.only:
         # A name the plan lacks used to select nothing, silently: an ablation letter or seed
         # the flags do not ask for, or a typo.
-        planned = [name for name, _ in out]
+        planned = [name for name, _ in out] + [name for name, _ in ensembles(args, only=False)]
         unknown = [n for n in args.only if n not in planned]
         if unknown:
             raise ValueError(
@@ -154,6 +159,81 @@ def experiments(args) -> list[tuple[str, dict]]:
             )
         out = [e for e in out if e[0] in args.only]
     return out
+
+
+STUDIES = ("mirror", "sumo", "ensemble")
+"""``--studies``, all run by default: no mirroring, the SUMO recipe, the seed ensembles."""
+ENSEMBLE_GROUPS = {"F-s": "F-ens", "sumo-s": "sumo-ens"}
+"""The ``ensemble`` study's predictors: a seed group's name prefix → its ensemble's name."""
+
+
+def ensembles(args, only: bool = True) -> list[tuple[str, list[str]]]:
+    """``(name, member runs)`` of the ``ensemble`` study: each group of two or more seeds in
+    this invocation (``--seeds``; ``--sumo-seeds`` with the ``sumo`` study), as one predictor.
+
+    Args:
+        only: keep only the ``--only`` names (when given).
+    """
+    if "ensemble" not in args.studies:
+        return []
+    seeds = {"F-s": args.seeds, "sumo-s": args.sumo_seeds if "sumo" in args.studies else []}
+    out = [
+        (ENSEMBLE_GROUPS[prefix], [f"{prefix}{s}" for s in sorted(set(group))])
+        for prefix, group in seeds.items()
+        if len(set(group)) >= 2
+    ]
+    if only and args.only:
+        out = [e for e in out if e[0] in args.only]
+    return out
+
+
+def record_fingerprint(record: dict) -> str:
+    """A short hash of a run's record: an ensemble is rescored when one of its members' changes
+    (retrained, rescored)."""
+    import hashlib
+
+    text = json.dumps(record, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def score_ensemble(name: str, members: list[str], out: Path, samples: Path, meta) -> None:
+    """Scores the runs ``members`` under ``out`` as one ensemble on the test split, at the mean
+    of their most probable modes and of their mixture means (one prediction pass), and leaves
+    its record and per-window errors beside theirs; cached while the members' records are
+    unchanged. Members not trained (yet) are reported and the ensemble skipped, so a job split
+    over sessions scores it once its last member is in."""
+    from cdstraj_jax.evaluation.evaluate import evaluate_run
+
+    missing = [
+        m
+        for m in members
+        if not (out / f"{m}.json").exists() or not (out / "runs" / m / "checkpoints").exists()
+    ]
+    if missing:
+        print(f"[{name}] not scored: {', '.join(missing)} not trained under {out}", flush=True)
+        return
+    fingerprints = {
+        m: record_fingerprint(json.loads((out / f"{m}.json").read_text())) for m in members
+    }
+    path = out / f"{name}.json"
+    workdirs = [out / "runs" / m for m in members]
+    if path.exists() and json.loads(path.read_text()).get("member_records") == fingerprints:
+        backfill_errors(workdirs, samples, path)
+        return
+    t1 = time.perf_counter()
+    scores = evaluate_run(workdirs, samples, "test", which="best", points=("mode", "mean"))
+    errors_path(path).unlink(missing_ok=True)  # they stand for the old members
+    save_run_errors(workdirs, samples, errors_path(path), scores["mode"])
+    record = {
+        "name": name,
+        **meta,
+        "members": members,
+        "member_records": fingerprints,
+        "eval_s": time.perf_counter() - t1,
+        "test": {"best": scores["mode"], "best_mean": scores["mean"]},
+    }
+    path.write_text(json.dumps(record, indent=1, default=str))
+    print(f"[{name}] ensemble of {', '.join(members)}, test RMSE {fmt_row(record['test']['best'])}")
 
 
 def run_config(base, overrides: dict):
@@ -335,7 +415,9 @@ def rmse_mismatch(errors, sample_hz: float, best: dict) -> str | None:
     return None
 
 
-def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict) -> bool:
+def save_run_errors(
+    predictor: str | Path | list[Path], samples: Path, path: Path, best: dict
+) -> bool:
     """Writes the per-window test errors of a run's best checkpoint, or of a baseline, to
     ``path``, if they give the record's RMSE.
 
@@ -345,8 +427,9 @@ def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict
     version, or on another CPU), and the table shows that run's plain gain.
 
     Args:
-        predictor: a training workdir (its best checkpoint at the most probable mode) or a
-            baseline's name (``cv``, ``ca``).
+        predictor: a training workdir (its best checkpoint at the most probable mode), a
+            list of them (an ensemble: the mean of those points), or a baseline's name
+            (``cv``, ``ca``).
         samples: the sample directory whose test split is scored.
         path: the ``.errors.npz`` file to write.
         best: the record's ``test.best`` result.
@@ -359,7 +442,8 @@ def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict
     from cdstraj_jax.evaluation.significance import save_errors
 
     ds = SampleDataset(samples)
-    errors = predictor_errors(str(predictor), ds, "test", which="best")
+    predictor = [str(p) for p in predictor] if isinstance(predictor, list) else str(predictor)
+    errors = predictor_errors(predictor, ds, "test", which="best")
     hz = ds.data_config.sample_hz
     problem = rmse_mismatch(errors, hz, best)
     if problem:
@@ -370,7 +454,7 @@ def save_run_errors(predictor: str | Path, samples: Path, path: Path, best: dict
     return True
 
 
-def backfill_errors(predictor: str | Path, samples: Path, result_path: Path) -> None:
+def backfill_errors(predictor: str | Path | list[Path], samples: Path, result_path: Path) -> None:
     """Gives a record scored before the records had per-window errors (or whose errors were
     dropped) its ``.errors.npz``, from its recorded best result (:func:`save_run_errors`)."""
     if not errors_path(result_path).exists():
@@ -459,6 +543,8 @@ def run_dataset(name: str, args, meta) -> None:
         if fine:
             rec_meta["finetune_sets"] = fine
         train_and_score(run_name, run_cfg, out / "runs" / run_name, samples, result_path, rec_meta)
+    for ens_name, members in ensembles(args):
+        score_ensemble(ens_name, members, out, samples, meta)
 
 
 # --------------------------------------------------------------------------------------------
@@ -682,6 +768,74 @@ def fmt_drift(name: str, drift: dict[str, dict[str, list[str]]], compared: list[
     )
 
 
+def gain_sentence(what: str, boot: dict) -> str:
+    """``what`` (an open parenthesis naming the predictors), the bootstrap's level and
+    clusters, and its gain with interval at every horizon (:func:`bootstrap_gain`)."""
+    pct = int(round(100 * boot["level"]))
+    at5 = boot["horizons"]["5s"]
+    return (
+        f"{what}, {pct} % interval from {boot['resamples']} resamples of the "
+        f"{boot['clusters']} test vehicles, {at5['clusters'] if at5 else 0} of them with a "
+        "true position at 5 s): "
+        + ", ".join(f"{h[:-1]} s {fmt_gain(boot['horizons'][h])}" for h in HORIZONS)
+        + "."
+    )
+
+
+def plain_gain_sentence(what: str, m: np.ndarray, cv: dict) -> str:
+    """``what`` and the gain of RMSEs ``m`` ``[horizon]`` (metres) over CV's, without
+    intervals (no per-window errors)."""
+    gain = 100 * (1 - m / rmse(cv))
+    return (
+        f"{what}: "
+        + ", ".join(
+            f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
+            for h, g in zip(HORIZONS, gain, strict=True)
+        )
+        + "."
+    )
+
+
+def ensemble_rows(
+    res: dict, errors: dict, prefix: str, label: str, cv: dict | None
+) -> tuple[list[str], list[str]]:
+    """The table row of a seed group's ensemble (``--studies ensemble``) and its sentences:
+    its gain over CV and over its members' mean, with intervals where the per-window errors
+    exist. Nothing when the group has no ensemble record."""
+    name = ENSEMBLE_GROUPS.get(prefix)
+    ens = res.get(name)
+    if ens is None:
+        return [], []
+    members = ens["members"]
+    stale = [
+        m
+        for m in members
+        if m not in res or record_fingerprint(res[m]) != ens["member_records"].get(m)
+    ]
+    seeds = ", ".join(m[len(prefix) :] for m in members)
+    row_label = f"{label}, ensemble of the seeds (the mean of their points)"
+    if stale:
+        row_label += f" (stale: {', '.join(stale)} changed since it was scored; rerun)"
+    nll, ens_m = ens["test"]["best"]["nll"], rmse(ens)
+    rows = [
+        f"| {row_label} | {cells(ens_m)} | {nll:.2f} | "
+        f"{len(members)} (seeds {seeds}) as one predictor |"
+    ]
+    sentences = []
+    what = f"{label}, ensemble of seeds {seeds}"
+    boot_cv = bootstrap_gain(res, errors, [name], "cv") if cv else None
+    if boot_cv is not None:
+        sentences.append(gain_sentence(f"Gain over constant velocity ({what}", boot_cv))
+    elif cv:
+        sentences.append(plain_gain_sentence(f"Gain over constant velocity ({what})", ens_m, cv))
+    boot_members = bootstrap_gain(res, errors, [name], members) if not stale else None
+    if boot_members is not None:
+        sentences.append(
+            gain_sentence(f"Gain of the ensemble over its members' mean ({what}", boot_members)
+        )
+    return rows, sentences
+
+
 def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = None) -> list[str]:
     """The Markdown of one data set's tables; its heading at ``level`` (``###``).
 
@@ -710,7 +864,7 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
         n: tuple(f"--set {a}" for a in r.get("sets") or ())
         + tuple(f"--finetune-set {a}" for a in r.get("finetune_sets") or ())
         for n, r in sorted(res.items())
-        if n not in ("cv", "ca")
+        if n not in ("cv", "ca") and "members" not in r  # an ensemble trains nothing
     }
     distinct = set(runs.values())
     if len(distinct) == 1 and distinct != {()}:
@@ -774,26 +928,14 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
                 continue
             boot = bootstrap_gain(res, errors, names, "cv") if which == "best" else None
             if boot is not None:
-                pct = int(round(100 * boot["level"]))
-                at5 = boot["horizons"]["5s"]
-                gains.append(
-                    f"Gain over constant velocity ({label.strip('*')}, mean over seeds, "
-                    f"{pct} % interval from {boot['resamples']} resamples of the "
-                    f"{boot['clusters']} test vehicles, {at5['clusters'] if at5 else 0} of "
-                    "them with a true position at 5 s): "
-                    + ", ".join(f"{h[:-1]} s {fmt_gain(boot['horizons'][h])}" for h in HORIZONS)
-                    + "."
-                )
+                what = f"Gain over constant velocity ({label.strip('*')}, mean over seeds"
+                gains.append(gain_sentence(what, boot))
                 continue
-            gain = 100 * (1 - m / rmse(cv))
-            gains.append(
-                f"Gain over constant velocity ({label.strip('*')}, mean over seeds{tag}): "
-                + ", ".join(
-                    f"{h[:-1]} s {'–' if np.isnan(g) else f'{g:+.1f} %'}"
-                    for h, g in zip(HORIZONS, gain, strict=True)
-                )
-                + "."
-            )
+            what = f"Gain over constant velocity ({label.strip('*')}, mean over seeds{tag})"
+            gains.append(plain_gain_sentence(what, m, cv))
+        ens_lines, ens_gains = ensemble_rows(res, errors, prefix, label.strip("*"), cv)
+        lines += ens_lines
+        gains += ens_gains
     for g in gains:
         lines += ["", g]
     lines.append("")
@@ -952,7 +1094,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--ablations", nargs="*", default=list(ABLATION_LETTERS), choices=list(ABLATION_LETTERS)
     )
     p.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--studies", nargs="*", default=["mirror", "sumo"])
+    p.add_argument(
+        "--studies",
+        nargs="*",
+        default=list(STUDIES),
+        choices=list(STUDIES),
+        help="the studies beside the full model and its ablations (none: the bare flag)",
+    )
     p.add_argument(
         "--pretrain-epochs",
         nargs=2,

@@ -344,3 +344,53 @@ def test_evaluate_and_compare_an_ensemble(run, run2, capsys):
         assert main(bad) == 2, bad
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and needle in err, (bad, err)
+
+
+def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
+    run, run2, tmp_path, capsys
+):
+    import sys
+
+    from tests.conftest import REPO
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import reproduce_ngsim
+
+    from cdstraj_jax.evaluation.evaluate import evaluate_run
+    from cdstraj_jax.evaluation.significance import load_errors, rmse_by_horizon
+
+    out = tmp_path / "us101"
+    (out / "runs").mkdir(parents=True)
+    members = ["sumo-s0", "sumo-s1"]
+    for m, workdir in zip(members, (run / "run", run2), strict=True):
+        (out / "runs" / m).symlink_to(workdir)
+        (out / f"{m}.json").write_text(json.dumps({"name": m, "test": {}}))
+    samples = run / "samples"
+    # A member not trained yet: reported, nothing written.
+    reproduce_ngsim.score_ensemble("sumo-ens", [*members, "sumo-s2"], out, samples, {})
+    assert "not scored: sumo-s2 not trained" in capsys.readouterr().out
+    assert not (out / "sumo-ens.json").exists()
+    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "abc"})
+    rec = json.loads((out / "sumo-ens.json").read_text())
+    want = evaluate_run([out / "runs" / m for m in members], samples, "test")
+    assert rec["members"] == members and rec["commit"] == "abc"
+    assert rec["test"]["best"]["rmse_m"] == pytest.approx(want["rmse_m"], rel=1e-6)
+    assert rec["test"]["best"]["checkpoint"]["step"] == want["checkpoint"]["step"]
+    assert rec["test"]["best_mean"]["point"] == "mean"
+    errors, hz = load_errors(out / "sumo-ens.errors.npz")
+    got = rmse_by_horizon(errors, hz)
+    for h, v in want["rmse_m"].items():
+        assert (v is None) == (got[h] is None) and (
+            v is None or got[h] == pytest.approx(v, rel=1e-5)
+        )
+    # Cached while the members' records are unchanged; rescored when one changes.
+    mtime = (out / "sumo-ens.json").stat().st_mtime_ns
+    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
+    assert (out / "sumo-ens.json").stat().st_mtime_ns == mtime
+    (out / "sumo-s1.json").write_text(json.dumps({"name": "sumo-s1", "test": {}, "retrained": 1}))
+    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
+    rec = json.loads((out / "sumo-ens.json").read_text())
+    assert rec["commit"] == "def"
+    assert rec["member_records"]["sumo-s1"] == reproduce_ngsim.record_fingerprint(
+        json.loads((out / "sumo-s1.json").read_text())
+    )

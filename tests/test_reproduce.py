@@ -159,6 +159,83 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     assert "5 s +25.0 %." in text and "interval" not in text
 
 
+def test_render_gives_a_seed_ensemble_its_row_and_its_gains_over_cv_and_its_members(tmp_path):
+    from cdstraj_jax.evaluation.significance import rmse_by_horizon
+
+    rng = np.random.default_rng(1)
+    cv_sq = rng.gamma(2.0, 1.0, (40, 25))
+    res, errors = {}, {}
+    # Members at 0.64× and 0.36× CV's squared errors; the ensemble at 0.25×: RMSE half CV's
+    # (+50 %), and 1 − 0.5 / mean(0.8, 0.6) = +28.6 % over the members' mean.
+    for name, scale, seed in (("cv", 1.0, 0), ("sumo-s0", 0.64, 0), ("sumo-s1", 0.36, 1)):
+        e = fake_errors(cv_sq * scale)
+        r = rmse_by_horizon(e, 5.0)
+        res[name] = fake_record(name, [r[h] for h in reproduce_ngsim.HORIZONS], seed=seed)
+        errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
+    del res["cv"]["train_s"]  # a baseline trains nothing
+    e = fake_errors(cv_sq * 0.25)
+    r = rmse_by_horizon(e, 5.0)
+    res["sumo-ens"] = {
+        "name": "sumo-ens",
+        "commit": "abc1234",
+        "machine": "test machine",
+        "members": ["sumo-s0", "sumo-s1"],
+        "member_records": {
+            m: reproduce_ngsim.record_fingerprint(res[m]) for m in ("sumo-s0", "sumo-s1")
+        },
+        "eval_s": 9.0,
+        "test": {
+            "best": fake_record("x", [r[h] for h in reproduce_ngsim.HORIZONS])["test"]["best"]
+        },
+    }
+    errors["sumo-ens"] = (e, 5.0, tmp_path / "sumo-ens.errors.npz")
+    lines = reproduce_ngsim.render_dataset("us101", res, errors=errors)
+    row = next(x for x in lines if "ensemble of the seeds" in x)
+    assert row.endswith("| 2.00 | 2 (seeds 0, 1) as one predictor |") and "stale" not in row
+    assert f"| {r['5s']:.2f} |" in row
+    gains = [x for x in lines if "ensemble of seeds 0, 1" in x]
+    assert len(gains) == 2
+    assert (
+        gains[0].startswith("Gain over constant velocity")
+        and "5 s +50.0 % [+50.0, +50.0]" in gains[0]
+    )
+    assert gains[1].startswith("Gain of the ensemble over its members' mean")
+    assert "5 s +28.6 % [+28.6, +28.6]" in gains[1]
+    # It trains nothing: not among the trainings, nor in the overrides by run.
+    assert "2 trainings" in "\n".join(lines)
+    # A member retrained since it was scored: the row says so and drops the members' gain.
+    res["sumo-s1"]["train_s"] = 61.0
+    lines = reproduce_ngsim.render_dataset("us101", res, errors=errors)
+    assert "(stale: sumo-s1 changed since it was scored; rerun)" in "\n".join(lines)
+    assert not any(x.startswith("Gain of the ensemble") for x in lines)
+
+
+def test_the_ensemble_study_plans_one_predictor_per_group_of_two_seeds_or_more():
+    parse = reproduce_ngsim.build_parser().parse_args
+    assert reproduce_ngsim.ensembles(parse([])) == [
+        ("F-ens", ["F-s0", "F-s1", "F-s2"]),
+        ("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"]),
+    ]
+    assert reproduce_ngsim.ensembles(parse(["--seeds", "0", "--sumo-seeds", "2", "1"])) == [
+        ("sumo-ens", ["sumo-s1", "sumo-s2"])
+    ]
+    assert reproduce_ngsim.ensembles(parse(["--studies", "ensemble"])) == [
+        ("F-ens", ["F-s0", "F-s1", "F-s2"])  # no SUMO fine-tunings without --studies sumo
+    ]
+    only = parse(["--only", "sumo-ens"])
+    assert reproduce_ngsim.ensembles(only) == [("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"])]
+    assert reproduce_ngsim.experiments(only) == []  # it scores the cached members, trains none
+    with pytest.raises(ValueError, match="--only F-ens: not a run"):
+        reproduce_ngsim.experiments(parse(["--seeds", "0", "--only", "F-ens"]))
+
+
+def test_an_unknown_study_is_refused(capsys):
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.main(["--studies", "ensembles"])
+    assert e.value.code == 2
+    assert "invalid choice: 'ensembles'" in capsys.readouterr().err
+
+
 def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_same_seeds(
     tmp_path,
 ):
