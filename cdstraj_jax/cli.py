@@ -106,18 +106,27 @@ def _add_prediction_args(q) -> None:
     )
 
 
+def _run_or_ensemble(args):
+    """The workdir, or the ``--ensemble`` runs, that a command predicts with: one, not both."""
+    if args.ensemble and args.workdir:
+        raise InputError(None, "--workdir and --ensemble: give one predictor, not both")
+    if not (args.ensemble or args.workdir):
+        raise InputError(None, f"{args.command} needs --workdir or --ensemble")
+    return args.ensemble or args.workdir
+
+
 def cmd_evaluate(args):
     import json
 
     from cdstraj_jax.evaluation.evaluate import evaluate_run
 
-    if args.ensemble and (args.workdir or args.baseline):
-        other = "--workdir" if args.workdir else "--baseline"
-        raise InputError(None, f"{other} and --ensemble: give one predictor, not both")
+    if args.ensemble and args.baseline:
+        raise InputError(None, "--baseline and --ensemble: give one predictor, not both")
     if not (args.ensemble or args.workdir or args.baseline):
         raise InputError(None, "evaluate needs --workdir, --ensemble or --baseline")
+    # a baseline may take its windowing from --workdir's config
     result = evaluate_run(
-        args.ensemble or args.workdir,
+        args.workdir if args.baseline else _run_or_ensemble(args),
         args.data,
         args.split,
         baseline=args.baseline,
@@ -158,7 +167,7 @@ def cmd_predict(args):
     print(
         format_summary(
             predict_run(
-                args.workdir,
+                _run_or_ensemble(args),
                 args.data,
                 args.out,
                 split=args.split,
@@ -173,7 +182,7 @@ def cmd_plot(args):
     from cdstraj_jax.viz import plot_run
 
     for path in plot_run(
-        args.workdir,
+        _run_or_ensemble(args),
         args.data,
         args.out,
         split=args.split,
@@ -263,6 +272,13 @@ def build_parser() -> argparse.ArgumentParser:
     def add_run_args(q, *, data_required=True, workdir=True):
         if workdir:
             q.add_argument("--workdir", help="a training run's workdir")
+            q.add_argument(
+                "--ensemble",
+                nargs="+",
+                metavar="RUN",
+                help="these runs' workdirs as one ensemble (mean point, pooled mixture), "
+                "instead of --workdir",
+            )
         q.add_argument("--data", required=data_required, help="sample directory")
         q.add_argument("--split", default="test", choices=("train", "val", "test"))
         q.add_argument("--checkpoint", default="best", choices=("best", "last"))
@@ -271,12 +287,6 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="RMSE at 1-5 s, NLL, ADE/FDE, minADE/FDE on a split")
     add_run_args(e)
     e.add_argument("--baseline", choices=("cv", "ca"), help="evaluate a physics baseline")
-    e.add_argument(
-        "--ensemble",
-        nargs="+",
-        metavar="RUN",
-        help="evaluate these runs' workdirs as one ensemble (mean point, pooled mixture)",
-    )
     _add_prediction_args(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)

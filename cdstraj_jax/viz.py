@@ -57,6 +57,9 @@ def plot_scene(
     top_modes: int = 3,
     sample_hz: float = 5.0,
     title: str | None = None,
+    names: list[str] | None = None,
+    legend_modes: int | None = None,
+    point=None,
 ) -> None:
     """Draws one sample with its predictions to a PNG.
 
@@ -71,6 +74,11 @@ def plot_scene(
             1σ ellipses are drawn at every whole second for the ``top_modes`` most probable.
         nbr_samples: ``[N, K, F, 2]`` the diffusion branch's K samples of each neighbour's future.
         nbr_pred: ``[N, F, 2]`` Ω's neighbour futures.
+        names: the modes' legend names (default: the 6 maneuvers, else ``mode m``).
+        legend_modes: name only this many of the most probable modes in the legend (an
+            ensemble's pooled mixture has ``E · 6``); the rest are drawn unnamed.
+        point: ``[F, 2]`` a point prediction that is not one of the modes (an ensemble's
+            mean point), drawn dotted.
     """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(11, 4.2), dpi=110)
@@ -94,7 +102,8 @@ def plot_scene(
         ax.plot(*fut[fmask].T, color="tab:green", lw=2.0, label="true future")
     if modes is not None:
         probs = np.asarray(mode_probs, float)
-        names = mode_names() if len(probs) == 6 else [f"mode {m}" for m in range(len(probs))]
+        if names is None:
+            names = mode_names() if len(probs) == 6 else [f"mode {m}" for m in range(len(probs))]
         order = np.argsort(-probs)
         colors = plt.cm.autumn(np.linspace(0, 0.8, len(order)))
         steps = [int(round(s * sample_hz)) - 1 for s in range(1, 6)]
@@ -105,7 +114,9 @@ def plot_scene(
                 color=colors[rank],
                 lw=1 + 2.5 * probs[m],
                 alpha=alpha,
-                label=f"{names[m]}  p={probs[m]:.2f}",
+                label=f"{names[m]}  p={probs[m]:.2f}"
+                if legend_modes is None or rank < legend_modes
+                else None,
             )
             if rank < top_modes and sigma is not None:
                 for k in steps:
@@ -119,6 +130,8 @@ def plot_scene(
                             colors[rank],
                             alpha,
                         )
+    if point is not None:
+        ax.plot(*np.asarray(point).T, color="k", lw=1.5, ls=":", label="point (members' mean)")
     if title is None and "scene" in sample:
         title = (
             f"{sample['scene']}  agent {sample.get('agent_id', '')}  t0={sample.get('t0', 0):.1f} s"
@@ -264,20 +277,26 @@ def plot_run(
     which: str = "best",
 ) -> list[str]:
     """Scene PNGs of a run's predictions on ``num`` samples of ``split``, and its training
-    curves; returns the written paths."""
+    curves; returns the written paths.
+
+    ``workdir`` may be a sequence of runs, drawn as one ensemble: its pooled mixture's modes
+    (the six most probable named, each with its member), the mean point it is scored at,
+    and every member's neighbour units; the training curves are the first member's.
+    """
     from pathlib import Path
 
     import jax
 
     from cdstraj_jax.data.dataset import SampleDataset
-    from cdstraj_jax.evaluation.evaluate import load_run
+    from cdstraj_jax.evaluation import ensemble as ens
+    from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor
     from cdstraj_jax.models import cdstraj as model
 
     out_dir = Path(out_dir)
     ds = SampleDataset(data_dir)
     # samples windowed for another model would be drawn under the wrong time axis, or fail
     # deep inside the network: refused up front, as evaluate and predict refuse them
-    cfg, params, _ = load_run(workdir, which=which, data=ds)
+    cfg, params, _ = load_predictor(workdir, which=which, data=ds)
     arrays = ds.load(split)
     if len(arrays["agent_id"]) == 0:
         raise InputError(data_dir, f"split '{split}' has no samples")
@@ -285,13 +304,31 @@ def plot_run(
     idx = pick_samples(arrays, num, seed=seed)
     batch = {k: v[idx] for k, v in arrays.items()}
     batch["sample_mask"] = np.ones(len(idx), bool)
-    out = model.predict(params, batch, jax.random.key(seed), return_units=True)
+    extra: dict = {}
+    if isinstance(params, ens.Ensemble):
+        stacked = ens.predict_members(params, batch, jax.random.key(seed), return_units=True)
+        out = ens.pool(stacked)
+        points = ens.mean_point(stacked, best_mode)
+        # every member's K units of a neighbour, [E, B, N, K, F, 2] -> [B, N, E·K, F, 2]
+        units_all = None
+        if stacked.nbr_units is not None:
+            u = np.moveaxis(np.asarray(stacked.nbr_units), 0, 3)
+            units_all = u.reshape(*u.shape[:3], -1, *u.shape[5:])
+        pred_mask = np.asarray(stacked.nbr_pred_mask[0]) if units_all is not None else None
+        m = stacked.mu.shape[2]
+        own = mode_names() if m == 6 else [f"mode {k}" for k in range(m)]
+        names = [f"{Path(r).name}: {n}" for r in params.runs for n in own]
+        extra = {"names": names, "legend_modes": m}
+    else:
+        out = model.predict(params, batch, jax.random.key(seed), return_units=True)
+        points, units_all = None, None if out.nbr_units is None else np.asarray(out.nbr_units)
+        pred_mask = None if out.nbr_units is None else np.asarray(out.nbr_pred_mask)
     written = []
     for j, i in enumerate(idx):
         sample = {k: v[i] for k, v in arrays.items()}
-        units = None if out.nbr_units is None else np.asarray(out.nbr_units[j])
+        units = None if units_all is None else units_all[j]
         if units is not None:
-            units = np.where(np.asarray(out.nbr_pred_mask[j])[:, None, None, None], units, np.nan)
+            units = np.where(pred_mask[j][:, None, None, None], units, np.nan)
         path = out_dir / f"scene_{split}_{j:02d}.png"
         plot_scene(
             path,
@@ -302,9 +339,12 @@ def plot_run(
             rho=np.asarray(out.rho[j]),
             nbr_samples=units,
             sample_hz=cfg.data.sample_hz,
+            point=None if points is None else points[j],
+            **extra,
         )
         written.append(str(path))
-    metrics = Path(workdir) / "metrics.jsonl"
+    first = workdir if isinstance(workdir, str | os.PathLike) else workdir[0]
+    metrics = Path(first) / "metrics.jsonl"
     if metrics.exists():
         path = out_dir / "training_curves.png"
         plot_training_curves(path, read_jsonl(metrics), cfg.train.best_metric)

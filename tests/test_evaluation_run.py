@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 
 import numpy as np
@@ -394,3 +395,66 @@ def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
     assert rec["member_records"]["sumo-s1"] == reproduce_ngsim.record_fingerprint(
         json.loads((out / "sumo-s1.json").read_text())
     )
+
+
+def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path):
+    import jax
+
+    from cdstraj_jax.evaluation import ensemble as ens
+    from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor, predicted_batches
+
+    r0, r1 = str(run / "run"), str(run2)
+    data = ["--data", str(run / "samples")]
+    out = tmp_path / "ens.parquet"
+    assert main(["predict", "--ensemble", r0, r1, *data, "--out", str(out)]) == 0
+    table = pq.read_table(out)
+    meta = table.schema.metadata
+    shapes = json.loads(meta[b"shapes"])
+    assert shapes["mu"] == [12, 25, 2] and shapes["point"] == [25, 2]
+    assert json.loads(meta[b"ensemble"]) == [r0, r1]
+    assert len(json.loads(meta[b"checkpoint_step"])) == 2
+    n = table.num_rows
+
+    def col(name, *shape):
+        return np.asarray(table.column(name).combine_chunks().values).reshape(n, *shape)
+
+    probs, mu, point = col("mode_probs", 12), col("mu", 12, 25, 2), col("point", 25, 2)
+    np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-5)
+    # Member-major: the first six modes are the first member's, at half its probabilities;
+    # the point is the mean of the members' most probable modes, as evaluate scores it.
+    ds = SampleDataset(run / "samples")
+    cfg, stacked, _ = load_predictor([r0, r1], data=ds)
+    want_mu, want_point, want_p0 = [], [], []
+    for batch, o in predicted_batches(stacked, ds, cfg, "test", jax.random.key(0)):
+        keep = np.asarray(batch["sample_mask"])
+        want_mu.append(np.asarray(o.mu[0])[keep])
+        want_p0.append(np.asarray(ens.member(o, 0).mode_probs)[keep])
+        want_point.append(ens.mean_point(o, best_mode)[keep])
+    np.testing.assert_allclose(mu[:, :6], np.concatenate(want_mu), atol=1e-4)
+    np.testing.assert_allclose(probs[:, :6], np.concatenate(want_p0) / 2, atol=1e-5)
+    np.testing.assert_allclose(point, np.concatenate(want_point), atol=1e-4)
+    expect = to_scene(
+        point,
+        table.column("origin_x").to_numpy(),
+        table.column("origin_y").to_numpy(),
+        table.column("rotation").to_numpy(),
+    )
+    np.testing.assert_allclose(col("point_scene", 25, 2), expect, atol=1e-3)
+    capsys.readouterr()
+    if importlib.util.find_spec("matplotlib") is not None:
+        fig = tmp_path / "fig"
+        assert main(["plot", "--ensemble", r0, r1, *data, "--out", str(fig), "--num", "1"]) == 0
+        paths = capsys.readouterr().out.split()
+        assert len(paths) == 2 and paths[-1].endswith("training_curves.png")
+        assert open(paths[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    # Neither predictor, or both: one line, exit status 2, nothing written.
+    for command in ("predict", "plot"):
+        dest = str(tmp_path / f"bad-{command}")
+        for bad, needle in (
+            ([], f"{command} needs --workdir or --ensemble"),
+            (["--workdir", r0, "--ensemble", r0, r1], "give one predictor, not both"),
+        ):
+            assert main([command, *bad, *data, "--out", dest]) == 2
+            err = capsys.readouterr().err.strip()
+            assert len(err.splitlines()) == 1 and needle in err, err
+        assert not (tmp_path / f"bad-{command}").exists()

@@ -6,6 +6,14 @@ left/normal, ...), ``mu [M, F, 2]`` and ``sigma [M, F, 2]`` (metres, agent frame
 [M, F]``, ``mu_scene [M, F, 2]`` (metres, the scene's frame), ``best_mode``, and
 ``lat_probs [3]``, ``lon_probs [2]`` where the model has maneuver heads. Array columns are
 fixed-size lists of the flattened arrays; their shapes are in the schema metadata.
+
+An ensemble of runs (``cdstraj predict --ensemble RUN RUN...``) writes its pooled mixture
+(:func:`cdstraj_jax.evaluation.ensemble.pool`): ``E · M`` modes, member-major (mode ``j`` is
+member ``j // M``'s mode ``j % M``, at probability ``P_e(m) / E``), ``best_mode`` the pooled
+mixture's most probable component, the maneuver probabilities the members' mean, and two more
+columns, ``point [F, 2]`` and ``point_scene [F, 2]``: the mean of the members' most probable
+modes, the point ``cdstraj evaluate --ensemble`` scores. Its metadata names the members
+(``ensemble``, a JSON list) and ``checkpoint_step`` is their steps, a JSON list.
 """
 
 from __future__ import annotations
@@ -20,9 +28,9 @@ import pyarrow.parquet as pq
 
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.windows import to_scene
-from cdstraj_jax.evaluation.evaluate import load_run
+from cdstraj_jax.evaluation import ensemble as ens
+from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor, predicted_batches
 from cdstraj_jax.io import atomic_path
-from cdstraj_jax.models import cdstraj as model
 
 
 def _fsl(a: np.ndarray) -> pa.Array:
@@ -42,15 +50,31 @@ def predict_run(
     batch_size: int | None = None,
     num_samples: int | None = None,
 ) -> dict:
-    """Writes ``out`` (Parquet, atomically); returns ``{"rows", "out", "modes"}``."""
+    """Writes ``out`` (Parquet, atomically); returns ``{"rows", "out", "modes"}``.
+
+    Args:
+        workdir: a training run's workdir, or a sequence of them, predicted as one ensemble
+            (module docstring).
+        seed: batch ``i`` is predicted with ``fold_in(key(seed), i)``, as ``cdstraj evaluate``
+            predicts it, so the rows are the predictions it scores.
+    """
     ds = SampleDataset(data_dir)
-    cfg, params, step = load_run(workdir, which=which, data=ds)
-    bs = batch_size or cfg.train.eval_batch_size
-    key = jax.random.key(seed)
+    cfg, params, step = load_predictor(workdir, which=which, data=ds)
+    ensemble = isinstance(params, ens.Ensemble)
     parts: dict[str, list] = {}
-    for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
-        out_b = model.predict(params, batch, jax.random.fold_in(key, i), num_samples=num_samples)
+    for batch, out_b in predicted_batches(
+        params, ds, cfg, split, jax.random.key(seed), num_samples=num_samples, batch_size=batch_size
+    ):
         keep = np.asarray(batch["sample_mask"])
+        if ensemble:
+            point = ens.mean_point(out_b, best_mode)[keep]
+            out_b = ens.pool(out_b)
+            parts.setdefault("point", []).append(point)
+            parts.setdefault("point_scene", []).append(
+                to_scene(
+                    point, batch["origin_x"][keep], batch["origin_y"][keep], batch["rotation"][keep]
+                )
+            )
         mu = np.asarray(out_b.mu)[keep]
         cols = {
             "scene": batch["scene"][keep],
@@ -84,8 +108,9 @@ def predict_run(
         {
             "cdstraj.table": "predictions",
             "shapes": json.dumps(shapes),
-            "checkpoint_step": str(step),
+            "checkpoint_step": json.dumps(step),
             "split": split,
+            **({"ensemble": json.dumps([str(r) for r in params.runs])} if ensemble else {}),
         }
     )
     with atomic_path(out) as tmp:
