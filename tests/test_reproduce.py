@@ -360,7 +360,8 @@ def test_write_doc_replaces_only_between_markers(tmp_path):
 @pytest.mark.slow
 def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, capsys):
     out, doc = tmp_path / "out", tmp_path / "results.md"
-    sets = [a for s in TINY_SETS for a in ("--set", s)]
+    # no MSE stage: one NLL epoch a run is enough to test the pipeline, not the models
+    sets = [a for s in [*TINY_SETS, "train.mse_epochs=0"] for a in ("--set", s)]
     args = ["--out", str(out), "--dataset", "us101", "--seeds", "0", "--ablations", "A"]
     reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
     us = out / "us101"

@@ -24,7 +24,8 @@ def test_schedule_study_trained_from_the_start(tmp_path, commonroad_ngsim, capsy
     sets = [a for s in TINY_SETS for a in ("--set", s)]
     argv = ["--protocol", "scratch", "--scratch-out", str(root), "--base", "F-s0"]
     argv += ["--schedules", "linear", "cosine", "--samplers", "ddim:2", "ddpm:3", "ddim:2:leading"]
-    argv += ["--write", str(doc), "--plot", str(png), *sets]
+    # no MSE stage, one NLL epoch: what is tested is the protocol, not how good the models get
+    argv += ["--write", str(doc), "--plot", str(png), *sets, "--set", "train.mse_epochs=0"]
     schedules.main(argv)
     for sched in ("linear", "cosine"):
         out = root / sched / "us101"
