@@ -8,9 +8,11 @@ Batches come from the bundled SUMO data windowed with the config's data section.
 compile time, training samples/s (one jitted, donated step of the NLL stage, the more
 expensive one) and inference samples/s (``predict`` with the config's K units and sampler).
 With ``--ensemble E`` it also times an ensemble of E models of the config (independently
-initialised) on the inference batch: one jitted ``vmap`` over their stacked parameters
-(:func:`cdstraj_jax.evaluation.ensemble.predict_members`, as ``cdstraj evaluate --ensemble``
-runs), against a ``lax.map`` over the members in one program and E ``predict`` calls in a loop.
+initialised) on the inference batch, through
+:func:`cdstraj_jax.evaluation.ensemble.predict_members` (what ``cdstraj evaluate --ensemble``
+runs) with each strategy: one jitted ``vmap`` over their stacked parameters, and a
+``lax.map`` over them in one program; and, for reference, E ``predict`` calls in a loop. It
+prints which strategy this backend runs by default.
 """
 
 from __future__ import annotations
@@ -66,45 +68,31 @@ def _best_of(fn, repeats: int = 3) -> float:
     return min(times)
 
 
-@jax.jit
-def _predict_members_in_sequence(params, batch, key):
-    """The members one after another inside one program (``lax.map``), for comparison."""
-    return jax.lax.map(lambda p: model.apply(p, batch, key=key, train=False), params)
-
-
 def time_ensemble(cfg: Config, batch: dict, members: int, key: jax.Array) -> dict:
-    """Seconds to predict ``batch`` with ``members`` models: vmapped together (what
-    ``--ensemble`` runs), mapped in sequence in one program (``lax.map``), and one ``predict``
-    call per member. All three draw each member's units with the same keys, so they compute
-    the same predictions.
+    """Seconds to predict ``batch`` with ``members`` models: with each of
+    :data:`~cdstraj_jax.evaluation.ensemble.STRATEGIES` (vmapped together, mapped in sequence
+    in one program), and one ``predict`` call per member. All of them draw each member's units
+    with the same keys, so they compute the same predictions.
     """
     params = [model.init(jax.random.key(100 + e), cfg) for e in range(members)]
     stacked = ens.stack(params, [f"init-{e}" for e in range(members)])
-    inputs = model.model_inputs(batch)
-    t0 = time.perf_counter()
-    jax.block_until_ready(ens.predict_members(stacked, batch, key).mu)
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(_predict_members_in_sequence(stacked.params, inputs, key).mu)
-    map_compile_s = time.perf_counter() - t0
-    vmap_s = _best_of(lambda i: ens.predict_members(stacked, batch, jax.random.fold_in(key, i)).mu)
-    map_s = _best_of(
-        lambda i: (
-            _predict_members_in_sequence(stacked.params, inputs, jax.random.fold_in(key, i)).mu
-        )
-    )
-    loop_s = _best_of(
+    result = {"ensemble_members": members, "ensemble_default": ens.default_strategy()}
+    for strategy in ens.STRATEGIES:
+
+        def run(i, strategy=strategy):
+            k = jax.random.fold_in(key, i)
+            return ens.predict_members(stacked, batch, k, strategy=strategy).mu
+
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(0))
+        result[f"ensemble_{strategy}_compile_s"] = time.perf_counter() - t0
+        best = _best_of(run)
+        result[f"ensemble_{strategy}_s"] = best
+        result[f"ensemble_{strategy}_samples_per_s"] = len(batch["hist"]) / best
+    result["ensemble_loop_s"] = _best_of(
         lambda i: [model.predict(p, batch, jax.random.fold_in(key, i)).mu for p in params]
     )
-    return {
-        "ensemble_members": members,
-        "ensemble_vmap_s": vmap_s,
-        "ensemble_lax_map_s": map_s,
-        "ensemble_loop_s": loop_s,
-        "ensemble_vmap_samples_per_s": len(batch["hist"]) / vmap_s,
-        "ensemble_compile_s": compile_s,
-        "ensemble_lax_map_compile_s": map_compile_s,
-    }
+    return result
 
 
 def main():

@@ -115,3 +115,19 @@ def test_stack_refuses_another_architecture_or_a_single_run():
     assert "\n" not in msg
     with pytest.raises(InputError, match="two runs or more"):
         ens.stack([a], ["runs/a"])
+
+
+def test_both_strategies_predict_the_same_and_a_third_is_refused():
+    from tests.test_models import assert_outputs_close, synthetic_batch
+
+    members = [model.init(jax.random.key(s), TINY) for s in (0, 1)]
+    e = ens.stack(members, ["runs/a", "runs/b"])
+    batch, key = synthetic_batch(3), jax.random.key(5)
+    mapped = ens.predict_members(e, batch, key, strategy="map", return_units=True)
+    vmapped = ens.predict_members(e, batch, key, strategy="vmap", return_units=True)
+    assert_outputs_close(mapped, vmapped, atol=1e-5, rtol=1e-4)
+    alone = model.predict(members[1], batch, key)
+    np.testing.assert_allclose(mapped.mu[1], alone.mu, atol=1e-5, rtol=1e-4)
+    assert ens.default_strategy() == ("map" if jax.default_backend() == "cpu" else "vmap")
+    with pytest.raises(ValueError, match="strategy 'pmap': one of vmap, map"):
+        ens.predict_members(e, batch, key, strategy="pmap")

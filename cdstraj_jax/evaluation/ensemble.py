@@ -1,10 +1,13 @@
-"""Ensembles of trained runs: the members' parameters stacked, one ``vmap``-ped prediction.
+"""Ensembles of trained runs: the members' parameters stacked, one jitted prediction.
 
 An ensemble of ``E`` runs of one architecture (typically the seeds of a recipe) is a single
-PyTree whose parameter leaves carry a leading member axis ``[E, ...]``. Its prediction is
-``vmap`` of :func:`cdstraj_jax.models.cdstraj.apply` over that axis under one ``jit``, so the
-members are predicted together, with one compilation, the way the model's ``K`` diffusion
-units are.
+PyTree whose parameter leaves carry a leading member axis ``[E, ...]``. Its prediction maps
+:func:`cdstraj_jax.models.cdstraj.apply`, written for one model, over that axis under one
+``jit``, with one compilation: ``vmap`` (the members together, the way the model's ``K``
+diffusion units are) or ``lax.map`` (one after another in the same program). ``vmap`` is the
+default on accelerators, ``lax.map`` on the CPU, where one member already keeps the cores
+busy and ``vmap``'s larger operands made it about 20 % slower (docs/benchmarks.md). Both give
+the same predictions.
 
 What an ensemble predicts (deep ensembles; Lakshminarayanan et al., 2017):
 
@@ -41,6 +44,9 @@ from cdstraj_jax.models import cdstraj as model
 
 SHARED_SECTIONS = ("data", "model", "diffusion")
 """The config sections every member must share: what the network and its inputs are."""
+
+STRATEGIES = ("vmap", "map")
+"""How :func:`predict_members` maps over the members: ``jax.vmap`` or ``jax.lax.map``."""
 
 TRACE_COUNTS = {"predict_members": 0}
 """How often :func:`predict_members`' jitted body was traced (a test proves no recompile)."""
@@ -110,12 +116,26 @@ def stack(members: Sequence[model.Params], runs: Sequence[str | os.PathLike]) ->
     return Ensemble(params=model.Params(state=stacked, config=shared), runs=runs)
 
 
+def default_strategy() -> str:
+    """The faster :data:`STRATEGIES` entry for the default backend: ``map`` on the CPU
+    (measured on 2 cores, docs/benchmarks.md), ``vmap`` on an accelerator, whose parallelism a
+    single member's batch need not fill."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
 @functools.partial(
     jax.jit,
-    static_argnames=("num_samples", "method", "num_inference_steps", "eta", "return_units"),
+    static_argnames=(
+        "num_samples",
+        "method",
+        "num_inference_steps",
+        "eta",
+        "return_units",
+        "strategy",
+    ),
 )
 def _predict_members(
-    params, batch, key, *, num_samples, method, num_inference_steps, eta, return_units
+    params, batch, key, *, num_samples, method, num_inference_steps, eta, return_units, strategy
 ):
     TRACE_COUNTS["predict_members"] += 1
     one = functools.partial(
@@ -129,6 +149,8 @@ def _predict_members(
         eta=eta,
         return_units=return_units,
     )
+    if strategy == "map":
+        return jax.lax.map(one, params)
     return jax.vmap(one)(params)
 
 
@@ -142,15 +164,21 @@ def predict_members(
     num_inference_steps: int | None = None,
     eta: float | None = None,
     return_units: bool = False,
+    strategy: str | None = None,
 ) -> model.Outputs:
-    """Every member's prediction of ``batch``, in one jitted ``vmap``.
+    """Every member's prediction of ``batch``, in one jitted program.
 
     Arguments as :func:`cdstraj_jax.models.cdstraj.predict`; every member uses ``key``.
+    ``strategy`` is a :data:`STRATEGIES` entry (``None``: :func:`default_strategy`); it
+    changes the speed, not the predictions.
 
     Returns:
         :class:`~cdstraj_jax.models.cdstraj.Outputs` with a leading member axis on every
         array (``mu``: ``[E, B, M, F, 2]`` metres, ``mode_log_probs``: ``[E, B, M]``, ...).
     """
+    strategy = default_strategy() if strategy is None else strategy
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy {strategy!r}: one of {', '.join(STRATEGIES)}")
     # Only the parameters are traced: the members' names are not part of the program, so
     # another ensemble of the same architecture and size reuses the compilation.
     return _predict_members(
@@ -162,6 +190,7 @@ def predict_members(
         num_inference_steps=num_inference_steps,
         eta=None if eta is None else float(eta),
         return_units=return_units,
+        strategy=strategy,
     )
 
 
