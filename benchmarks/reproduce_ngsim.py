@@ -233,7 +233,10 @@ def score_ensemble(name: str, members: list[str], out: Path, samples: Path, meta
         "test": {"best": scores["mode"], "best_mean": scores["mean"]},
     }
     path.write_text(json.dumps(record, indent=1, default=str))
-    print(f"[{name}] ensemble of {', '.join(members)}, test RMSE {fmt_row(record['test']['best'])}")
+    print(
+        f"[{name}] ensemble of {', '.join(members)}, test RMSE {fmt_row(record['test']['best'])}",
+        flush=True,
+    )
 
 
 def run_config(base, overrides: dict):

@@ -528,9 +528,11 @@ def train_from_start(root: Path, base: str, schedule: str, clip: float | None, s
         argv += ["--set", kv]
     args = reproduce_ngsim.build_parser().parse_args(argv)
     try:
-        reproduce_ngsim.experiments(args)
+        planned = reproduce_ngsim.experiments(args)
     except ValueError as e:
         raise InputError(None, f"--base {base}: {e}") from None
+    if not planned:  # an ensemble of the study (F-ens, sumo-ens) trains no model of its own
+        raise InputError(None, f"--base {base}: not a trained run (an ensemble trains nothing)")
     reproduce_ngsim.run_dataset(SCRATCH_DATASET, args, reproduce_ngsim.invocation_meta(args))
     return out / SCRATCH_DATASET
 

@@ -309,11 +309,12 @@ def plot_run(
         stacked = ens.predict_members(params, batch, jax.random.key(seed), return_units=True)
         out = ens.pool(stacked)
         points = ens.mean_point(stacked, best_mode)
-        # every member's K units of a neighbour, [E, B, N, K, F, 2] -> [B, N, E·K, F, 2]
+        # every member's K units of a neighbour, member-major:
+        # [E, B, N, K, F, 2] -> [B, N, E, K, F, 2] -> [B, N, E·K, F, 2]
         units_all = None
         if stacked.nbr_units is not None:
-            u = np.moveaxis(np.asarray(stacked.nbr_units), 0, 3)
-            units_all = u.reshape(*u.shape[:3], -1, *u.shape[5:])
+            u = np.moveaxis(np.asarray(stacked.nbr_units), 0, 2)
+            units_all = u.reshape(*u.shape[:2], -1, *u.shape[4:])
         pred_mask = np.asarray(stacked.nbr_pred_mask[0]) if units_all is not None else None
         m = stacked.mu.shape[2]
         own = mode_names() if m == 6 else [f"mode {k}" for k in range(m)]

@@ -388,6 +388,7 @@ def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
     mtime = (out / "sumo-ens.json").stat().st_mtime_ns
     reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
     assert (out / "sumo-ens.json").stat().st_mtime_ns == mtime
+    assert json.loads((out / "sumo-ens.json").read_text())["commit"] == "abc"
     (out / "sumo-s1.json").write_text(json.dumps({"name": "sumo-s1", "test": {}, "retrained": 1}))
     reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
     rec = json.loads((out / "sumo-ens.json").read_text())
@@ -397,7 +398,7 @@ def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
     )
 
 
-def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path):
+def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path, monkeypatch):
     import jax
 
     from cdstraj_jax.evaluation import ensemble as ens
@@ -442,11 +443,35 @@ def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path):
     np.testing.assert_allclose(col("point_scene", 25, 2), expect, atol=1e-3)
     capsys.readouterr()
     if importlib.util.find_spec("matplotlib") is not None:
+        from cdstraj_jax import viz
+
+        drawn = []
+        draw = viz.plot_scene
+        monkeypatch.setattr(viz, "plot_scene", lambda *a, **kw: (drawn.append(kw), draw(*a, **kw)))
         fig = tmp_path / "fig"
         assert main(["plot", "--ensemble", r0, r1, *data, "--out", str(fig), "--num", "1"]) == 0
         paths = capsys.readouterr().out.split()
         assert len(paths) == 2 and paths[-1].endswith("training_curves.png")
         assert open(paths[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+        # What was drawn: the 12 pooled modes named by member, the mean point, and both
+        # members' units of each neighbour, member-major ([N, E·K, F, 2]).
+        (kw,) = drawn
+        k = cfg.diffusion.num_units
+        assert kw["modes"].shape == (12, 25, 2) and len(kw["names"]) == 12
+        assert kw["names"][0].startswith("run: ") and kw["names"][6].startswith("run-s1: ")
+        assert kw["point"].shape == (25, 2) and kw["legend_modes"] == 6
+        units = kw["nbr_samples"]
+        assert units.shape[1:] == (2 * k, 25, 2)
+        # member e's K units of each neighbour are its own, at units[:, e·K:(e+1)·K]
+        arrays = ds.load("test")
+        idx = viz.pick_samples(arrays, 1, seed=0)
+        one = {key: v[idx] for key, v in arrays.items()}
+        one["sample_mask"] = np.ones(1, bool)
+        own = ens.predict_members(stacked, one, jax.random.key(0), return_units=True)
+        shown = np.asarray(own.nbr_pred_mask[0, 0])[:, None, None, None]
+        for e in range(2):
+            want = np.where(shown, np.asarray(own.nbr_units[e, 0]), np.nan)
+            np.testing.assert_allclose(units[:, e * k : (e + 1) * k], want, atol=1e-4)
     # Neither predictor, or both: one line, exit status 2, nothing written.
     for command in ("predict", "plot"):
         dest = str(tmp_path / f"bad-{command}")

@@ -93,6 +93,12 @@ def test_schedule_study_from_the_start_refuses_a_base_it_cannot_train(tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--base Z-s0: --only Z-s0" in err[0]
     assert not list(tmp_path.glob("*/us101"))  # nothing converted or trained
+    # An ensemble of the reproduce script is one of its names, but not a model to retrain.
+    with pytest.raises(SystemExit) as e:
+        schedules.main([*argv[:-1], "F-ens"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--base F-ens: not a trained run" in err[0]
+    assert not list(tmp_path.glob("*/us101"))
     with pytest.raises(SystemExit) as e:  # --set is the scratch protocol's
         schedules.main(["--out", str(tmp_path), "--set", "train.seed=1"])
     assert e.value.code == 2 and "--set applies to --protocol scratch" in capsys.readouterr().err
