@@ -1012,12 +1012,15 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
                 )
         lines.append("")
     runs = [r for n, r in res.items() if "train_s" in r]
+    scored = [r for r in res.values() if "members" in r]  # ensembles: evaluation only
     if runs:
         total = sum(r["train_s"] + r.get("eval_s", 0) for r in runs)
-        commits = sorted({r["commit"] for r in runs})
-        machines = sorted({r["machine"] for r in runs})
+        total += sum(r.get("eval_s", 0) for r in scored)
+        commits = sorted({r["commit"] for r in runs + scored})
+        machines = sorted({r["machine"] for r in runs + scored})
+        also = f" and {len(scored)} ensemble{'s' * (len(scored) > 1)} scored" if scored else ""
         lines += [
-            f"{len(runs)} trainings, {total / 60:.0f} min of training + evaluation in all; "
+            f"{len(runs)} trainings{also}, {total / 60:.0f} min of training + evaluation in all; "
             f"commit(s) {', '.join(f'`{c}`' for c in commits)}; "
             f"{'; '.join(machines)}.",
             "",

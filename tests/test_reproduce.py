@@ -202,7 +202,8 @@ def test_render_gives_a_seed_ensemble_its_row_and_its_gains_over_cv_and_its_memb
     assert gains[1].startswith("Gain of the ensemble over its members' mean")
     assert "5 s +28.6 % [+28.6, +28.6]" in gains[1]
     # It trains nothing: not among the trainings, nor in the overrides by run.
-    assert "2 trainings" in "\n".join(lines)
+    # its evaluation time (9 s) counts in the total
+    assert "2 trainings and 1 ensemble scored, 2 min of" in "\n".join(lines)
     # A member retrained since it was scored: the row says so and drops the members' gain.
     res["sumo-s1"]["train_s"] = 61.0
     lines = reproduce_ngsim.render_dataset("us101", res, errors=errors)
