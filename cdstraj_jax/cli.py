@@ -232,7 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_windows)
 
     i = sub.add_parser(
-        "inspect", help="summarise a track table, a sample directory or a training run"
+        "inspect",
+        help="summarise a track table, a sample directory, a training run or a predictions file",
     )
     i.add_argument("path")
     i.set_defaults(func=cmd_inspect)

@@ -60,7 +60,9 @@ def make_windows(
 
 
 def inspect(path: str | os.PathLike) -> dict:
-    """A summary of a track table (a Parquet file), a sample directory or a training run."""
+    """A summary of a track table (a Parquet file), a sample directory, a training run or a
+    predictions file of ``cdstraj predict``."""
+    from cdstraj_jax.evaluation.predict import is_predictions, summarize_predictions
     from cdstraj_jax.training.summary import is_run, summarize_run
 
     if is_run(path):
@@ -69,6 +71,8 @@ def inspect(path: str | os.PathLike) -> dict:
         return summarize_samples(path)
     if not os.path.exists(path):
         raise InputError(path, "no such file or directory")
+    if is_predictions(path):
+        return summarize_predictions(path)
     return {"path": str(path), **summarize_tracks(read_tracks(path))}
 
 

@@ -14,6 +14,8 @@ mixture's most probable component, the maneuver probabilities the members' mean,
 columns, ``point [F, 2]`` and ``point_scene [F, 2]``: the mean of the members' most probable
 modes, the point ``cdstraj evaluate --ensemble`` scores. Its metadata names the members
 (``ensemble``, a JSON list) and ``checkpoint_step`` is their steps, a JSON list.
+
+``cdstraj inspect preds.parquet`` summarises such a file (:func:`summarize_predictions`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import os
 import jax
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cdstraj_jax.data.dataset import SampleDataset
@@ -31,6 +34,41 @@ from cdstraj_jax.data.windows import to_scene
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor, predicted_batches
 from cdstraj_jax.io import atomic_path
+
+TABLE = "predictions"
+"""The ``cdstraj.table`` schema metadata of a predictions file."""
+
+
+def is_predictions(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a Parquet file written by :func:`predict_run` (by its metadata)."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, pa.ArrowException):  # not Parquet: another reader names the problem
+        return False
+    return meta.get(b"cdstraj.table") == TABLE.encode()
+
+
+def summarize_predictions(path: str | os.PathLike) -> dict:
+    """What ``cdstraj inspect`` prints for a predictions file: rows, split, modes, the
+    checkpoint step(s), the ensemble's members where there are some, and each column's
+    per-row shape."""
+    pf = pq.ParquetFile(path)
+    meta = {k.decode(): v.decode() for k, v in (pf.schema_arrow.metadata or {}).items()}
+    shapes = json.loads(meta.get("shapes", "{}"))
+    scenes = pq.read_table(path, columns=["scene"]).column("scene")
+    out = {
+        "path": str(path),
+        "table": TABLE,
+        "rows": pf.metadata.num_rows,
+        "split": meta.get("split"),
+        "scenes": len(pc.unique(scenes)),
+        "modes": shapes.get("mode_probs", [None])[0],
+        "checkpoint_step": json.loads(meta.get("checkpoint_step", "null")),
+    }
+    if "ensemble" in meta:
+        out["ensemble"] = json.loads(meta["ensemble"])
+    out["columns"] = {name: shapes.get(name, []) for name in pf.schema_arrow.names}
+    return out
 
 
 def _fsl(a: np.ndarray) -> pa.Array:
@@ -66,15 +104,10 @@ def predict_run(
         params, ds, cfg, split, jax.random.key(seed), num_samples=num_samples, batch_size=batch_size
     ):
         keep = np.asarray(batch["sample_mask"])
+        point = None
         if ensemble:
             point = ens.mean_point(out_b, best_mode)[keep]
             out_b = ens.pool(out_b)
-            parts.setdefault("point", []).append(point)
-            parts.setdefault("point_scene", []).append(
-                to_scene(
-                    point, batch["origin_x"][keep], batch["origin_y"][keep], batch["rotation"][keep]
-                )
-            )
         mu = np.asarray(out_b.mu)[keep]
         cols = {
             "scene": batch["scene"][keep],
@@ -98,6 +131,11 @@ def predict_run(
         if out_b.lat_log_probs is not None:
             cols["lat_probs"] = np.asarray(out_b.lat_probs)[keep]
             cols["lon_probs"] = np.asarray(out_b.lon_probs)[keep]
+        if point is not None:
+            cols["point"] = point
+            cols["point_scene"] = to_scene(
+                point, batch["origin_x"][keep], batch["origin_y"][keep], batch["rotation"][keep]
+            )
         for k, v in cols.items():
             parts.setdefault(k, []).append(v)
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
@@ -106,7 +144,7 @@ def predict_run(
         {k: (_fsl(v) if v.ndim > 1 else pa.array(v)) for k, v in arrays.items()}
     ).replace_schema_metadata(
         {
-            "cdstraj.table": "predictions",
+            "cdstraj.table": TABLE,
             "shapes": json.dumps(shapes),
             "checkpoint_step": json.dumps(step),
             "split": split,
