@@ -29,9 +29,13 @@ def _plt():
     return plt
 
 
-def mode_names() -> list[str]:
-    """Names of the 6 maneuver modes in the decoder's order (lateral-major)."""
-    return [f"{lat}/{lon}" for lat in LAT_CLASSES for lon in LON_CLASSES]
+def mode_names(num_modes: int | None = None) -> list[str]:
+    """Names of the 6 maneuver modes in the decoder's order (lateral-major); for another
+    ``num_modes`` (a model without the maneuver decoder), ``mode 0``, ``mode 1``, ..."""
+    names = [f"{lat}/{lon}" for lat in LAT_CLASSES for lon in LON_CLASSES]
+    if num_modes is None or num_modes == len(names):
+        return names
+    return [f"mode {m}" for m in range(num_modes)]
 
 
 def _ellipse(ax, mu, sx, sy, rho, color, alpha):
@@ -103,7 +107,7 @@ def plot_scene(
     if modes is not None:
         probs = np.asarray(mode_probs, float)
         if names is None:
-            names = mode_names() if len(probs) == 6 else [f"mode {m}" for m in range(len(probs))]
+            names = mode_names(len(probs))
         order = np.argsort(-probs)
         colors = plt.cm.autumn(np.linspace(0, 0.8, len(order)))
         steps = [int(round(s * sample_hz)) - 1 for s in range(1, 6)]
@@ -289,7 +293,7 @@ def plot_run(
 
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation import ensemble as ens
-    from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor
+    from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn
     from cdstraj_jax.models import cdstraj as model
 
     out_dir = Path(out_dir)
@@ -308,7 +312,7 @@ def plot_run(
     if isinstance(params, ens.Ensemble):
         stacked = ens.predict_members(params, batch, jax.random.key(seed), return_units=True)
         out = ens.pool(stacked)
-        points = ens.mean_point(stacked, best_mode)
+        points = point_fn(params, "mode")(stacked)  # what evaluate --ensemble scores
         # every member's K units of a neighbour, member-major:
         # [E, B, N, K, F, 2] -> [B, N, E, K, F, 2] -> [B, N, E·K, F, 2]
         units_all = None
@@ -317,13 +321,13 @@ def plot_run(
             units_all = u.reshape(*u.shape[:2], -1, *u.shape[4:])
         pred_mask = np.asarray(stacked.nbr_pred_mask[0]) if units_all is not None else None
         m = stacked.mu.shape[2]
-        own = mode_names() if m == 6 else [f"mode {k}" for k in range(m)]
-        names = [f"{Path(r).name}: {n}" for r in params.runs for n in own]
+        names = [f"{Path(r).name}: {n}" for r in params.runs for n in mode_names(m)]
         extra = {"names": names, "legend_modes": m}
     else:
         out = model.predict(params, batch, jax.random.key(seed), return_units=True)
-        points, units_all = None, None if out.nbr_units is None else np.asarray(out.nbr_units)
-        pred_mask = None if out.nbr_units is None else np.asarray(out.nbr_pred_mask)
+        points = units_all = pred_mask = None
+        if out.nbr_units is not None:
+            units_all, pred_mask = np.asarray(out.nbr_units), np.asarray(out.nbr_pred_mask)
     written = []
     for j, i in enumerate(idx):
         sample = {k: v[i] for k, v in arrays.items()}

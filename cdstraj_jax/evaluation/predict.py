@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.windows import to_scene
 from cdstraj_jax.evaluation import ensemble as ens
-from cdstraj_jax.evaluation.evaluate import best_mode, load_predictor, predicted_batches
+from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn, predicted_batches
 from cdstraj_jax.io import atomic_path
 
 TABLE = "predictions"
@@ -106,7 +106,7 @@ def predict_run(
         keep = np.asarray(batch["sample_mask"])
         point = None
         if ensemble:
-            point = ens.mean_point(out_b, best_mode)[keep]
+            point = point_fn(params, "mode")(out_b)[keep]  # what evaluate --ensemble scores
             out_b = ens.pool(out_b)
         mu = np.asarray(out_b.mu)[keep]
         cols = {
