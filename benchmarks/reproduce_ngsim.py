@@ -91,6 +91,10 @@ ABLATION_LETTERS = "".join(k for k in ABLATIONS if k != "F")
 """The ablations run by default and reported in the ablation table (A–E, and G)."""
 GROUPS = (
     ("sumo-s", "CDSTraj (this code), SUMO pre-trained then fine-tuned"),
+    (
+        "sumo-refit-s",
+        "CDSTraj (this code), SUMO pre-trained then fine-tuned on train + val, last checkpoint",
+    ),
     ("F-s", "CDSTraj (this code), trained from scratch"),
 )
 """Runs reported as mean ± std over their seeds: (name prefix, row label)."""
@@ -145,6 +149,11 @@ def experiments(args) -> list[tuple[str, dict]]:
         out += [
             (f"sumo-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain"}) for s in args.sumo_seeds
         ]
+    if "refit" in args.studies:  # the same fine-tunings on train + val (config.refit)
+        out += [
+            (f"sumo-refit-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain", "refit": True})
+            for s in args.sumo_seeds
+        ]
     if args.only:
         # A name the plan lacks used to select nothing, silently: an ablation letter or seed
         # the flags do not ask for, or a typo.
@@ -161,22 +170,28 @@ def experiments(args) -> list[tuple[str, dict]]:
     return out
 
 
-STUDIES = ("mirror", "sumo", "ensemble")
-"""``--studies``, all run by default: no mirroring, the SUMO recipe, the seed ensembles."""
-ENSEMBLE_GROUPS = {"F-s": "F-ens", "sumo-s": "sumo-ens"}
+STUDIES = ("mirror", "sumo", "refit", "ensemble")
+"""``--studies``, all run by default: no mirroring, the SUMO recipe, the SUMO recipe refit on
+train + val, the seed ensembles."""
+ENSEMBLE_GROUPS = {"F-s": "F-ens", "sumo-s": "sumo-ens", "sumo-refit-s": "sumo-refit-ens"}
 """The ``ensemble`` study's predictors: a seed group's name prefix → its ensemble's name."""
 
 
 def ensembles(args, only: bool = True) -> list[tuple[str, list[str]]]:
     """``(name, member runs)`` of the ``ensemble`` study: each group of two or more seeds in
-    this invocation (``--seeds``; ``--sumo-seeds`` with the ``sumo`` study), as one predictor.
+    this invocation (``--seeds``; ``--sumo-seeds`` with the ``sumo`` and ``refit`` studies), as
+    one predictor.
 
     Args:
         only: keep only the ``--only`` names (when given).
     """
     if "ensemble" not in args.studies:
         return []
-    seeds = {"F-s": args.seeds, "sumo-s": args.sumo_seeds if "sumo" in args.studies else []}
+    seeds = {
+        "F-s": args.seeds,
+        "sumo-s": args.sumo_seeds if "sumo" in args.studies else [],
+        "sumo-refit-s": args.sumo_seeds if "refit" in args.studies else [],
+    }
     out = [
         (ENSEMBLE_GROUPS[prefix], [f"{prefix}{s}" for s in sorted(set(group))])
         for prefix, group in seeds.items()
@@ -240,12 +255,15 @@ def score_ensemble(name: str, members: list[str], out: Path, samples: Path, meta
 
 
 def run_config(base, overrides: dict):
-    """``base`` with a run's ablation letter and ``train.*`` overrides applied."""
-    from cdstraj_jax.config import ablation, override
+    """``base`` with a run's ablation letter, refit (train + val) and ``train.*`` overrides
+    applied."""
+    from cdstraj_jax.config import ablation, override, refit
 
     cfg = base
     if "ablation" in overrides:
         cfg = ablation(cfg, overrides["ablation"])
+    if overrides.get("refit"):
+        cfg = refit(cfg)
     sets = [f"{k}={v}" for k, v in overrides.items() if k.startswith("train.")]
     return override(cfg, sets)
 
@@ -311,6 +329,17 @@ def prepare_data(name: str, out: Path, cfg) -> Path:
     if not samples.exists():
         make_windows(tracks, samples, cfg.data)
     print(f"[{name}] data ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    return samples
+
+
+def prepare_refit(out: Path, cfg) -> Path:
+    """Windows the data set's tracks with a :func:`~cdstraj_jax.config.refit` config (the
+    validation scenes in the training split, at its ``t0`` stride); cached."""
+    from cdstraj_jax.data.pipeline import make_windows
+
+    samples = out / "refit-samples"
+    if not samples.exists():
+        make_windows(out / "tracks.parquet", samples, cfg.data)
     return samples
 
 
@@ -545,7 +574,18 @@ def run_dataset(name: str, args, meta) -> None:
         rec_meta = {**meta, "overrides": overrides, "config": to_dict(run_cfg)}
         if fine:
             rec_meta["finetune_sets"] = fine
-        train_and_score(run_name, run_cfg, out / "runs" / run_name, samples, result_path, rec_meta)
+        # A refit run trains on its own windows and is scored on the test split of the same
+        # sample directory as every other row, so the bootstrap pairs the same windows.
+        train_samples = prepare_refit(out, run_cfg) if overrides.get("refit") else samples
+        train_and_score(
+            run_name,
+            run_cfg,
+            out / "runs" / run_name,
+            train_samples,
+            result_path,
+            rec_meta,
+            test_samples=samples,
+        )
     for ens_name, members in ensembles(args):
         score_ensemble(ens_name, members, out, samples, meta)
 
@@ -860,7 +900,14 @@ def render_dataset(name: str, res: dict, level: int = 3, errors: dict | None = N
         lines += [
             f"Test split: {sizes['samples']} windows; {counts} have a true position at "
             "1 / 2 / 3 / 4 / 5 s. RMSE in metres, CS-LSTM protocol (the mean of the most "
-            "probable maneuver's mode), best checkpoint on validation.",
+            "probable maneuver's mode), best checkpoint on validation"
+            + (
+                " (the train + val rows: the last checkpoint, trained on the training and "
+                "validation scenes with the recipe chosen on validation)"
+                if any(n.startswith("sumo-refit-") for n in res)
+                else ""
+            )
+            + ".",
             "",
         ]
     runs = {

@@ -226,6 +226,12 @@ class TrainConfig:
         val_max_batches: at most this many validation batches (None: the whole split).
         val_num_units: K diffusion units per neighbour during validation.
         best_metric: the validation metric (lower is better) that picks the best checkpoint.
+        checkpoint_selection: how the best checkpoint (the one evaluated) is chosen: ``"val"``
+            (the lowest ``best_metric`` on the validation split; ``None`` means the same, so
+            records from before this key match) or ``"last"`` (the newest epoch's: no held-out
+            split picks it, as when the final model is trained on train + val,
+            :func:`refit`). Under ``"last"`` a validation split is optional (it is still
+            scored and logged if it has samples) and early stopping is refused.
         early_stopping_patience: stop after this many validations without a new best
             (None: never).
         early_stopping_per_stage: the patience counts only the current stage's
@@ -280,6 +286,7 @@ class TrainConfig:
     val_max_batches: int | None = None
     val_num_units: int = 4
     best_metric: str = "val_rmse_mean_m"
+    checkpoint_selection: str | None = None
     early_stopping_patience: int | None = None
     early_stopping_per_stage: bool = True
     early_stopping_against: str | None = None
@@ -325,6 +332,35 @@ def ablation(cfg: Config, model: str) -> Config:
     if model not in ABLATIONS:
         raise InputError(None, f"unknown ablation {model!r} (known: {sorted(ABLATIONS)})")
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **ABLATIONS[model]))
+
+
+def refit(cfg: Config) -> Config:
+    """``cfg`` trained as a final model on train + val: the validation scenes of
+    ``data.split_scenes`` join the training split, the last checkpoint is the one evaluated
+    (``train.checkpoint_selection="last"``) and nothing stops early. The recipe (epochs,
+    learning rate, ...) is the one chosen on validation; the test split is unchanged.
+
+    Raises:
+        InputError: ``data.split_scenes`` is not set (a hashed split has no fixed list to move)
+            or lists no validation scene.
+    """
+    split = cfg.data.split_scenes
+    if split is None:
+        raise InputError(None, "refit: data.split_scenes is null (needs a fixed scene list)")
+    listed = {name: tuple(scenes) for name, scenes in split}
+    val = listed.get("val", ())
+    if not val:
+        raise InputError(None, "refit: data.split_scenes lists no 'val' scene to train on")
+    listed["train"] = listed.get("train", ()) + val
+    listed["val"] = ()
+    return dataclasses.replace(
+        cfg,
+        name=f"{cfg.name}-refit",
+        data=dataclasses.replace(cfg.data, split_scenes=tuple(listed.items())),
+        train=dataclasses.replace(
+            cfg.train, checkpoint_selection="last", early_stopping_patience=None
+        ),
+    )
 
 
 def to_dict(cfg) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -216,9 +217,11 @@ def test_the_ensemble_study_plans_one_predictor_per_group_of_two_seeds_or_more()
     assert reproduce_ngsim.ensembles(parse([])) == [
         ("F-ens", ["F-s0", "F-s1", "F-s2"]),
         ("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"]),
+        ("sumo-refit-ens", ["sumo-refit-s0", "sumo-refit-s1", "sumo-refit-s2"]),
     ]
     assert reproduce_ngsim.ensembles(parse(["--seeds", "0", "--sumo-seeds", "2", "1"])) == [
-        ("sumo-ens", ["sumo-s1", "sumo-s2"])
+        ("sumo-ens", ["sumo-s1", "sumo-s2"]),
+        ("sumo-refit-ens", ["sumo-refit-s1", "sumo-refit-s2"]),
     ]
     assert reproduce_ngsim.ensembles(parse(["--studies", "ensemble"])) == [
         ("F-ens", ["F-s0", "F-s1", "F-s2"])  # no SUMO fine-tunings without --studies sumo
@@ -621,6 +624,66 @@ def test_render_reports_sumo_seeds_as_their_own_row():
     assert (
         "| CDSTraj (this code), trained from scratch | 0.50 | 1.00 | 2.00 | 3.00 | 5.00 | 2.00 "
         "| 1 (seed 0) |" in text
+    )
+
+
+def test_the_refit_study_trains_on_train_and_val_and_is_scored_on_the_shared_test_split(
+    tmp_path, commonroad_ngsim, monkeypatch
+):
+    from cdstraj_jax.config import load_config, to_dict
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    calls = {}
+
+    def fake_train_and_score(name, cfg, workdir, samples, result_path, meta, test_samples=None):
+        calls[name] = (cfg, Path(samples), Path(test_samples or samples))
+
+    monkeypatch.setattr(reproduce_ngsim, "train_and_score", fake_train_and_score)
+    monkeypatch.setattr(reproduce_ngsim, "prepare_sumo", lambda *a, **k: tmp_path / "sumo")
+    out = tmp_path / "out"
+    sets = [a for s in TINY_SETS for a in ("--set", s)]
+    args = reproduce_ngsim.build_parser().parse_args(
+        ["--out", str(out), "--dataset", "us101", "--studies", "refit", "--sumo-seeds", "0"]
+        + ["--only", "sumo-refit-s0"]
+        + sets
+    )
+    assert [n for n, _ in reproduce_ngsim.experiments(args)] == ["sumo-refit-s0"]
+    # The pre-training is cached, so only the refit is "trained".
+    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), args.set)
+    (out / "us101").mkdir(parents=True)
+    pre = {"config": to_dict(reproduce_ngsim.pretrain_config(base, args))}
+    (out / "us101" / "sumo-pretrain.json").write_text(json.dumps(pre))
+    reproduce_ngsim.run_dataset("us101", args, {"commit": "x"})
+    cfg, train_samples, test_samples = calls["sumo-refit-s0"]
+    us = out / "us101"
+    assert (train_samples, test_samples) == (us / "refit-samples", us / "samples")
+    assert cfg.train.checkpoint_selection == "last" and cfg.train.early_stopping_patience is None
+    assert cfg.train.init_from == str(us / "runs" / "sumo-pretrain")
+    assert cfg.train.seed == 0 and list(calls) == ["sumo-refit-s0"]
+    refit_ds, ds = SampleDataset(train_samples), SampleDataset(test_samples)
+    assert refit_ds.num_samples("val") == 0 < ds.num_samples("val")
+    assert refit_ds.num_samples("test") == ds.num_samples("test")
+    assert refit_ds.num_samples("train") > ds.num_samples("train")
+    val_scenes = dict(base.data.split_scenes)["val"]
+    assert set(val_scenes) <= set(refit_ds.manifest["splits"]["train"]["scenes"])
+
+
+def test_render_gives_the_refit_seeds_their_own_row():
+    res = {
+        "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),
+        "sumo-s0": fake_record("sumo-s0", [0.4, 0.8, 1.6, 2.4, 3.0], seed=0),
+        "sumo-refit-s0": fake_record("sumo-refit-s0", [0.4, 0.8, 1.6, 2.4, 4.0], seed=0),
+        "sumo-refit-s1": fake_record("sumo-refit-s1", [0.6, 1.0, 1.8, 2.6, 6.0], seed=1),
+    }
+    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    label = "CDSTraj (this code), SUMO pre-trained then fine-tuned on train + val, last checkpoint"
+    assert f"| {label} | 0.50 ± 0.10 |" in text and "2 (seeds 0, 1) |" in text
+    assert f"({label}, mean over seeds): 1 s +50.0 %" in text and "5 s +37.5 %" in text
+    # not mixed into the validation-selected seeds' row
+    assert "| **CDSTraj (this code), SUMO pre-trained then fine-tuned** | 0.40 |" in text
+    assert "the train + val rows: the last checkpoint" in text
+    assert "the train + val rows" not in "\n".join(
+        reproduce_ngsim.render_dataset("us101", {k: v for k, v in res.items() if "refit" not in k})
     )
 
 

@@ -17,12 +17,13 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.cli import main
-from cdstraj_jax.config import DataConfig, TrainConfig, override
-from cdstraj_jax.data.dataset import write_samples
+from cdstraj_jax.config import DataConfig, TrainConfig, override, refit
+from cdstraj_jax.data.dataset import SampleDataset, write_samples
 from cdstraj_jax.data.schema import concat_tracks
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.training import loop
 from cdstraj_jax.training.checkpoint import Checkpointer
+from cdstraj_jax.training.summary import summarize_run
 from tests.conftest import build_tracks, straight_agent
 from tests.test_models import TINY
 
@@ -407,6 +408,56 @@ def test_init_from_checkpoint_picks_the_best_or_the_last(tmp_path, samples, monk
         with pytest.raises(InputError, match="train.init_from_checkpoint.*'latest'"):
             loop.train(bad, tmp_path / "bad", samples, progress=False)
         assert not (tmp_path / "bad").exists()
+
+
+SCENE_SPLIT = (("train", ("sc0", "sc1", "sc2")), ("val", ("sc3",)), ("test", ("sc4",)))
+
+
+def test_refit_trains_without_validation_and_keeps_the_last_checkpoint(tmp_path):
+    cfg = refit(
+        dataclasses.replace(CFG, data=dataclasses.replace(DATA_CFG, split_scenes=SCENE_SPLIT))
+    )
+    data = tmp_path / "refit-samples"
+    write_samples(tiny_tracks(), data, cfg.data)
+    ds = SampleDataset(data)
+    assert ds.num_samples("val") == 0 and ds.num_samples("train") > 0
+    out = loop.train(cfg, tmp_path / "run", str(data), progress=False)
+    assert out["status"] == "done" and out["step"] == out["total_steps"]
+    assert out["best"] == {loop.LAST_METRIC: -float(out["step"])}
+    records = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert not [r for r in map(json.loads, records) if r["kind"] == "epoch"]  # no validation
+    ck = Checkpointer(tmp_path / "run")
+    assert ck.best.best_step() == ck.latest_step() == out["step"]
+    ck.close()
+    summary = summarize_run(tmp_path / "run")
+    assert summary["checkpoint_selection"] == "last" and summary["best"] is None
+    # The ordinary selection needs a validation split, and "last" refuses early stopping;
+    # both before any workdir is made.
+    for bad, match in [
+        (override(cfg, ["train.checkpoint_selection=val"]), "split 'val' has no samples"),
+        (override(cfg, ["train.early_stopping_patience=2"]), "early_stopping_patience: value 2"),
+        (override(cfg, ["train.checkpoint_selection=newest"]), "'newest'"),
+    ]:
+        with pytest.raises(InputError, match=match):
+            loop.train(bad, tmp_path / "bad", str(data), progress=False)
+        assert not (tmp_path / "bad").exists()
+
+
+def test_last_selection_keeps_the_newest_epoch_over_a_better_validation(
+    tmp_path, samples, monkeypatch
+):
+    # Validation only gets worse (1, 2, 3, 4 m): "val" would keep epoch 1, "last" keeps 4 and
+    # still logs every validation.
+    cfg, _ = scripted_validation(monkeypatch, per_stage=True)
+    cfg = override(cfg, ["train.checkpoint_selection=last", "train.early_stopping_patience=null"])
+    out = loop.train(cfg, tmp_path / "run", samples, progress=False)
+    assert out["status"] == "done" and out["best"] == {loop.LAST_METRIC: -float(out["step"])}
+    ck = Checkpointer(tmp_path / "run")
+    assert ck.best.best_step() == ck.latest_step() == out["step"]
+    ck.close()
+    summary = summarize_run(tmp_path / "run")
+    assert [e["val_rmse_mean_m"] for e in summary["epochs"]] == [1.0, 2.0, 3.0, 4.0]
+    assert summary["best"]["epoch"] == 4
 
 
 def test_a_resumed_run_stops_early_where_an_uninterrupted_one_does(tmp_path, samples, monkeypatch):

@@ -234,6 +234,11 @@ def check_choice(key: str, value: str | None, choices: tuple[str, ...]) -> None:
 EARLY_STOPPING_AGAINST = ("best", "stage_best")
 """The ``train.early_stopping_against`` values: what a validation must beat to reset the
 patience count (the best so far over all stages, or the best so far in its own stage)."""
+CHECKPOINT_SELECTIONS = ("val", "last")
+"""The ``train.checkpoint_selection`` values: the best validation, or the newest epoch."""
+LAST_METRIC = "-step"
+"""The best checkpoint's ranking under ``checkpoint_selection="last"``: minus its step, so the
+newest epoch's is always the lowest and the checkpointer keeps it."""
 
 
 def init_from_run(
@@ -421,12 +426,27 @@ def train(
     # Even where unused (no init_from), a typo is an error.
     check_choice("train.init_from_checkpoint", tc.init_from_checkpoint, CHECKPOINT_KINDS)
     check_choice("train.early_stopping_against", tc.early_stopping_against, EARLY_STOPPING_AGAINST)
+    check_choice("train.checkpoint_selection", tc.checkpoint_selection, CHECKPOINT_SELECTIONS)
     against_stage = tc.early_stopping_against == "stage_best"
+    select_last = tc.checkpoint_selection == "last"
+    if select_last and tc.early_stopping_patience is not None:
+        raise InputError(
+            None,
+            f"train.early_stopping_patience: value {tc.early_stopping_patience} with "
+            "train.checkpoint_selection 'last' (no validation picks the checkpoint; use null)",
+        )
     ds = SampleDataset(data_dir)
     ds.check_compatible(cfg.data)
     n_train = ds.num_samples("train")
     if n_train == 0:
         raise InputError(data_dir, "split 'train' has no samples")
+    n_val = ds.num_samples("val")
+    if n_val == 0 and not select_last:
+        raise InputError(
+            data_dir,
+            "split 'val' has no samples to pick the best checkpoint "
+            "(train.checkpoint_selection 'last' trains without one)",
+        )
     devices = tuple(jax.devices())
     if len(devices) > 1 and tc.batch_size % len(devices):
         raise InputError(
@@ -546,7 +566,9 @@ def train(
                     break
                 start_batch = 0
                 epoch += 1
-                if epoch % tc.eval_every_epochs == 0 or epoch == epochs:
+                validate = epoch % tc.eval_every_epochs == 0 or epoch == epochs
+                metric = None
+                if validate and n_val:
                     val = evaluate_params(
                         state.eval_params,
                         ds,
@@ -560,6 +582,12 @@ def train(
                     rec.update({f"val_{k}": v for k, v in val.items()})
                     log.write(rec)
                     metric = rec.get(tc.best_metric)
+                if select_last:
+                    # Every epoch's end replaces the best, so an interrupted run still has
+                    # its newest epoch to evaluate.
+                    ckpt.save_best(step_i, state, meta_at(epoch, 0), -float(step_i), LAST_METRIC)
+                    ckpt.save(step_i, state, meta_at(epoch, 0))
+                elif validate:
                     if metric is not None and math.isfinite(metric):
                         new_best = ckpt.save_best(
                             step_i, state, meta_at(epoch, 0), metric, tc.best_metric
@@ -584,6 +612,6 @@ def train(
         "step": step_i,
         "total_steps": total_steps,
         "workdir": str(workdir),
-        "best": {tc.best_metric: best},
+        "best": {LAST_METRIC if select_last else tc.best_metric: best},
         "train_s": train_s(),
     }

@@ -29,9 +29,11 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
     """The run's epochs, its best validation epoch and how it ended.
 
     Returns:
-        ``{"path", "best_metric", "planned_epochs", "epochs_run", "stopped_early",
-        "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...}, "val_rmse_mean_m",
-        "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL in nats.
+        ``{"path", "best_metric", "checkpoint_selection", "planned_epochs", "epochs_run",
+        "stopped_early", "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...}, "val_rmse_mean_m",
+        "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL in nats. Under
+        ``train.checkpoint_selection="last"`` the best is the newest validated epoch (``None``
+        when the run had no validation split).
 
     Raises:
         InputError: no metrics log, or a line of it that is not JSON.
@@ -64,14 +66,18 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
         }
         for r in epochs
     ]
+    selection = train.get("checkpoint_selection") or "val"
     scored = [r for r in rows if r[metric] is not None]
     # The first of equal values, as the checkpointer keeps the first new best.
     best = min(scored, key=lambda r: r[metric]) if scored else None
+    if selection == "last":  # the newest epoch's checkpoint, whatever its validation says
+        best = rows[-1] if rows else None
     planned = int(train.get("mse_epochs", 0)) + int(train.get("nll_epochs", 0))
     run = rows[-1]["epoch"] if rows else 0
     return {
         "path": str(workdir),
         "best_metric": metric,
+        "checkpoint_selection": selection,
         "planned_epochs": planned,
         "epochs_run": run,
         "stopped_early": 0 < run < planned,
