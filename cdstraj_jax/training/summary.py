@@ -30,8 +30,8 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
 
     Returns:
         ``{"path", "best_metric", "checkpoint_selection", "planned_epochs", "epochs_run",
-        "stopped_early", "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...}, "val_rmse_mean_m",
-        "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL in nats. Under
+        "stopped_early", "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...},
+        "val_rmse_mean_m", "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL in nats. Under
         ``train.checkpoint_selection="last"`` the best is the newest validated epoch (``None``
         when the run had no validation split).
 
