@@ -31,9 +31,9 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
     Returns:
         ``{"path", "best_metric", "checkpoint_selection", "planned_epochs", "epochs_run",
         "stopped_early", "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...},
-        "val_rmse_mean_m", "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL in nats. Under
-        ``train.checkpoint_selection="last"`` the best is the newest validated epoch (``None``
-        when the run had no validation split).
+        "val_rmse_mean_m", "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL
+        in nats. Under ``train.checkpoint_selection="last"`` the best is the newest validated
+        epoch (``None`` when the run had no validation split).
 
     Raises:
         InputError: no metrics log, or a line of it that is not JSON.
