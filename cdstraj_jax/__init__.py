@@ -5,7 +5,7 @@ tools and the CLI start without loading JAX):
 
 * config: :class:`Config`, :class:`DataConfig`, :class:`ModelConfig`,
   :class:`DiffusionConfig`, :class:`TrainConfig`, :func:`load_config`, :func:`override`,
-  :func:`ablation`
+  :func:`ablation`, :func:`refit`
 * data: :func:`read_tracks`, :func:`write_tracks`, :func:`make_track_table`,
   :func:`write_samples`, :class:`SampleDataset`, :func:`mirror_batch`
 * diffusion: :mod:`diffusion` (``make_schedule``, ``q_sample``, ``sample``, ``eps_loss``, ...)
@@ -27,6 +27,7 @@ from cdstraj_jax.config import (
     ablation,
     load_config,
     override,
+    refit,
 )
 from cdstraj_jax.data.augment import mirror_batch
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
@@ -75,6 +76,7 @@ __all__ = [
     "mirror_batch",
     "override",
     "read_tracks",
+    "refit",
     "write_samples",
     "write_tracks",
     *_LAZY,

@@ -185,20 +185,39 @@ def group_validation_keys(keys) -> dict[str, list[str]]:
     return {t: groups[t] for t, _ in VALIDATION_PANELS if t in groups}
 
 
+def best_checkpoint_step(
+    records: list[dict], best_metric: str = TrainConfig.best_metric, selection: str | None = None
+) -> int | None:
+    """The step of the checkpoint a run keeps as its best, from its metrics records: the epoch
+    with the lowest ``best_metric`` (the first of equal values, as the checkpointer keeps), or
+    under ``train.checkpoint_selection="last"`` the newest epoch's end (the last step record's
+    step when the run had no validation). ``None`` if nothing says."""
+    if selection == "last":
+        ends = [r["step"] for r in records if r.get("kind") in ("epoch", "step")]
+        return max(ends) if ends else None
+    scored = [r for r in records if r.get("kind") == "epoch" and r.get(best_metric) is not None]
+    return min(scored, key=lambda r: r[best_metric])["step"] if scored else None
+
+
 def plot_training_curves(
-    path: str | os.PathLike, records: list[dict], best_metric: str = TrainConfig.best_metric
+    path: str | os.PathLike,
+    records: list[dict],
+    best_metric: str = TrainConfig.best_metric,
+    selection: str | None = None,
 ) -> None:
     """Loss per step (by stage) and validation metrics per epoch, to a PNG.
 
     One panel for the training loss, then one per unit (:func:`group_validation_keys`). A
-    dotted line marks where a new training stage starts (MSE → NLL), and a grey line the epoch
-    with the lowest ``best_metric`` (the one that picks the best checkpoint).
+    dotted line marks where a new training stage starts (MSE → NLL), and a grey line the best
+    checkpoint (:func:`best_checkpoint_step`).
 
     Args:
         records: metrics records with ``kind`` ``"step"`` (``step``, ``loss``, ``stage``) or
             ``"epoch"`` (``step``, ``val_loss`` and any ``val_rmse_5s_m`` etc.).
         best_metric: the validation key whose minimum is marked (skipped if absent): the
             run's ``train.best_metric``.
+        selection: the run's ``train.checkpoint_selection`` (``"last"``: the newest epoch is
+            marked, whatever its validation).
     """
     plt = _plt()
     steps = [r for r in records if r.get("kind") == "step"]
@@ -222,8 +241,7 @@ def plot_training_curves(
     boundaries = [
         b["step"] for a, b in itertools.pairwise(steps) if a.get("stage") != b.get("stage")
     ]
-    scored = [r for r in epochs if r.get(best_metric) is not None]
-    best_step = min(scored, key=lambda r: r[best_metric])["step"] if scored else None
+    best_step = best_checkpoint_step(records, best_metric, selection)
     for ax, (title, keys) in zip(axes[1:n], groups.items(), strict=True):
         # horizons in order, coloured light to dark, so 1 s … 5 s read as a sequence
         colors = plt.cm.viridis(np.linspace(0.0, 0.85, len(keys)))
@@ -352,6 +370,8 @@ def plot_run(
     metrics = Path(first) / "metrics.jsonl"
     if metrics.exists():
         path = out_dir / "training_curves.png"
-        plot_training_curves(path, read_jsonl(metrics), cfg.train.best_metric)
+        plot_training_curves(
+            path, read_jsonl(metrics), cfg.train.best_metric, cfg.train.checkpoint_selection
+        )
         written.append(str(path))
     return written

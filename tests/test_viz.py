@@ -10,6 +10,7 @@ pytest.importorskip("matplotlib")
 from cdstraj_jax.config import DataConfig  # noqa: E402
 from cdstraj_jax.data.windows import grid_scene, iter_scene_rows, scene_samples  # noqa: E402
 from cdstraj_jax.viz import (  # noqa: E402
+    best_checkpoint_step,
     group_validation_keys,
     plot_scene,
     plot_training_curves,
@@ -52,6 +53,20 @@ def test_training_curves(tmp_path):
     out = tmp_path / "curves.png"
     plot_training_curves(out, records)
     assert png_size(out)[0] > 800
+
+
+def test_the_marked_best_checkpoint_follows_the_runs_selection():
+    records = [{"kind": "step", "step": i, "loss": 1.0} for i in range(1, 31)]
+    records += [
+        {"kind": "epoch", "step": 10 * e, "val_rmse_mean_m": v}
+        for e, v in [(1, 2.0), (2, 1.0), (3, 1.5)]
+    ]
+    assert best_checkpoint_step(records) == 20  # the lowest validation
+    assert best_checkpoint_step(records, selection="val") == 20
+    assert best_checkpoint_step(records, selection="last") == 30  # the newest epoch
+    no_val = [r for r in records if r["kind"] == "step"]
+    assert best_checkpoint_step(no_val) is None
+    assert best_checkpoint_step(no_val, selection="last") == 30
 
 
 def test_validation_panels_never_mix_units():
