@@ -662,7 +662,10 @@ def test_the_refit_study_trains_on_train_and_val_and_is_scored_on_the_shared_tes
     assert cfg.train.seed == 0 and list(calls) == ["sumo-refit-s0"]
     refit_ds, ds = SampleDataset(train_samples), SampleDataset(test_samples)
     assert refit_ds.num_samples("val") == 0 < ds.num_samples("val")
-    assert refit_ds.num_samples("test") == ds.num_samples("test")
+    refit_test, test = refit_ds.load("test"), ds.load("test")
+    assert len(test["t0"]) > 0 and refit_test.keys() == test.keys()
+    for k in test:  # the same test windows, window for window
+        np.testing.assert_array_equal(refit_test[k], test[k], err_msg=k)
     assert refit_ds.num_samples("train") > ds.num_samples("train")
     val_scenes = dict(base.data.split_scenes)["val"]
     assert set(val_scenes) <= set(refit_ds.manifest["splits"]["train"]["scenes"])
