@@ -3,7 +3,7 @@
 Usage:
     python benchmarks/reproduce_ngsim.py [--out runs/reproduce] [--dataset us101 urban]
         [--seeds 0 1 2] [--ablations A B C D E G] [--ablation-seeds 0]
-        [--studies mirror sumo ensemble] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
+        [--studies mirror sumo refit ensemble] [--sumo-seeds 0 1 2] [--pretrain-seed 1]
         [--pretrain-epochs MSE NLL]
         [--pretrain-data TRACKS] [--pretrain-t0-stride N] [--set KEY=VALUE ...]
         [--finetune-set train.KEY=VALUE ...]
@@ -30,7 +30,13 @@ config, then trains and evaluates, on the test split:
   tables), so which fine-tuning seeds are asked for never changes it. A ``--set`` reaches both
   stages; a ``--finetune-set train.KEY=VALUE`` reaches the fine-tunings only (e.g. their
   learning rate), so they start from the same cached pre-training;
-* ``F-ens`` and ``sumo-ens`` (``--studies ensemble``): the ``--seeds`` (``--sumo-seeds``) runs
+* ``sumo-refit-s<seed>`` (``--studies refit``): the same fine-tunings from the same pre-training,
+  on the training and validation scenes (:func:`cdstraj_jax.config.refit`: windowed into
+  ``<out>/<dataset>/refit-samples``, no early stopping, the last checkpoint evaluated), scored
+  on the test split of ``samples`` like every other row; a refit that cannot train (a hashed
+  split, a ``--finetune-set`` early stopping) is refused before any run starts;
+* ``F-ens``, ``sumo-ens`` and ``sumo-refit-ens`` (``--studies ensemble``): the ``--seeds``
+  (``--sumo-seeds``) runs
   of a group scored as one predictor (:mod:`cdstraj_jax.evaluation.ensemble`: the mean of the
   members' points, the uniform mixture of their mixtures for the NLL), trained nothing; a
   group of fewer than two seeds has none. It is rescored when a member's record changes, and
@@ -790,8 +796,8 @@ def fmt_drift(name: str, drift: dict[str, dict[str, list[str]]], compared: list[
     cfg_path = DATASETS[name][0]
     if not drift:
         return (
-            f"Every run here has today's `{cfg_path}` config, apart from its own seed, ablation "
-            "and pre-training."
+            f"Every run here has today's `{cfg_path}` config, apart from its own seed, ablation, "
+            "pre-training and refit (train + val)."
         )
     now = to_dict(load_config(str(REPO / cfg_path)))
     parts = []
@@ -1223,10 +1229,43 @@ def main(argv=None):
     from cdstraj_jax.errors import InputError
 
     try:
+        if not args.render_only:
+            check_plan(args)
         run(args, argv)
     except InputError as e:  # e.g. a broken per-window error file: one line, status 2
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+
+
+def check_plan(args) -> None:
+    """Builds every planned run's config before any work, so a run that cannot be trained (a
+    refit of a hashed split, a ``--finetune-set`` that gives a refit early stopping) fails in
+    one line at the start, not after hours of the runs planned before it.
+
+    Raises:
+        InputError: the first run whose config is refused.
+    """
+    from cdstraj_jax.config import load_config, override
+    from cdstraj_jax.errors import InputError
+
+    fine = finetune_sets(args)
+    for name in args.dataset:
+        base = load_config(str(REPO / DATASETS[name][0]), args.set)
+        for run_name, overrides in experiments(args):
+            try:
+                cfg = run_config(base, overrides)
+            except InputError as e:
+                raise InputError(e.path, f"{run_name} ({name}): {e.message}") from None
+            cfg = override(cfg, fine) if overrides.get("pretrain") else cfg
+            if cfg.train.checkpoint_selection == "last" and (
+                cfg.train.early_stopping_patience is not None
+            ):
+                raise InputError(
+                    None,
+                    f"{run_name} ({name}): train.early_stopping_patience "
+                    f"{cfg.train.early_stopping_patience} from --finetune-set: a refit keeps "
+                    "its last checkpoint and has no validation split to stop on",
+                )
 
 
 def invocation_meta(args) -> dict:

@@ -190,12 +190,12 @@ def best_checkpoint_step(
 ) -> int | None:
     """The step of the checkpoint a run keeps as its best, from its metrics records: the epoch
     with the lowest ``best_metric`` (the first of equal values, as the checkpointer keeps), or
-    under ``train.checkpoint_selection="last"`` the newest epoch's end (the last step record's
-    step when the run had no validation). ``None`` if nothing says."""
+    under ``train.checkpoint_selection="last"`` the newest epoch record's (every epoch's end
+    logs one there, validated or not). ``None`` if nothing says."""
+    epochs = [r for r in records if r.get("kind") == "epoch"]
     if selection == "last":
-        ends = [r["step"] for r in records if r.get("kind") in ("epoch", "step")]
-        return max(ends) if ends else None
-    scored = [r for r in records if r.get("kind") == "epoch" and r.get(best_metric) is not None]
+        return max(r["step"] for r in epochs) if epochs else None
+    scored = [r for r in epochs if r.get(best_metric) is not None]
     return min(scored, key=lambda r: r[best_metric])["step"] if scored else None
 
 

@@ -671,6 +671,29 @@ def test_the_refit_study_trains_on_train_and_val_and_is_scored_on_the_shared_tes
     assert set(val_scenes) <= set(refit_ds.manifest["splits"]["train"]["scenes"])
 
 
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--set", "data.split_scenes=null"], "sumo-refit-s0 (us101): refit: data.split_scenes"),
+        (
+            ["--finetune-set", "train.early_stopping_patience=2"],
+            "sumo-refit-s0 (us101): train.early_stopping_patience 2 from --finetune-set",
+        ),
+    ],
+)
+def test_a_refit_that_cannot_train_is_refused_before_any_work(tmp_path, capsys, extra, message):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        reproduce_ngsim.main(
+            ["--out", str(out), "--dataset", "us101", "--studies", "sumo", "refit"]
+            + ["--sumo-seeds", "0", "--write", str(tmp_path / "r.md"), *extra]
+        )
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not out.exists() and not (tmp_path / "r.md").exists()  # nothing was done
+
+
 def test_render_gives_the_refit_seeds_their_own_row():
     res = {
         "cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]),

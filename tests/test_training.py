@@ -414,29 +414,33 @@ SCENE_SPLIT = (("train", ("sc0", "sc1", "sc2")), ("val", ("sc3",)), ("test", ("s
 
 
 def test_refit_trains_without_validation_and_keeps_the_last_checkpoint(tmp_path):
-    cfg = refit(
-        dataclasses.replace(CFG, data=dataclasses.replace(DATA_CFG, split_scenes=SCENE_SPLIT))
-    )
+    ordinary = dataclasses.replace(DATA_CFG, split_scenes=SCENE_SPLIT)
+    cfg = refit(dataclasses.replace(CFG, data=ordinary))
     data = tmp_path / "refit-samples"
     write_samples(tiny_tracks(), data, cfg.data)
     ds = SampleDataset(data)
     assert ds.num_samples("val") == 0 and ds.num_samples("train") > 0
     out = loop.train(cfg, tmp_path / "run", str(data), progress=False)
     assert out["status"] == "done" and out["step"] == out["total_steps"]
-    assert out["best"] == {loop.LAST_METRIC: -float(out["step"])}
+    assert out["best"] == {} and out["checkpoint_selection"] == "last"
     records = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
-    assert not [r for r in map(json.loads, records) if r["kind"] == "epoch"]  # no validation
+    epochs = [r for r in map(json.loads, records) if r["kind"] == "epoch"]
+    # one bare record per epoch's end, no validation
+    assert [r["epoch"] for r in epochs] == [1, 2] and not any("val_" in k for k in epochs[0])
     ck = Checkpointer(tmp_path / "run")
-    assert ck.best.best_step() == ck.latest_step() == out["step"]
+    assert ck.best.best_step() == ck.latest_step() == out["step"] == epochs[-1]["step"]
     ck.close()
     summary = summarize_run(tmp_path / "run")
-    assert summary["checkpoint_selection"] == "last" and summary["best"] is None
+    assert summary["checkpoint_selection"] == "last" and summary["epochs_run"] == 2
+    assert summary["best"]["step"] == out["step"] and not summary["stopped_early"]
     # The ordinary selection needs a validation split, and "last" refuses early stopping;
     # both before any workdir is made.
     for bad, match in [
         (override(cfg, ["train.checkpoint_selection=val"]), "split 'val' has no samples"),
         (override(cfg, ["train.early_stopping_patience=2"]), "early_stopping_patience: value 2"),
         (override(cfg, ["train.checkpoint_selection=newest"]), "'newest'"),
+        # a config of another explicit split than the windows' (here: the ordinary split)
+        (dataclasses.replace(CFG, data=ordinary), "data_config.split_scenes"),
     ]:
         with pytest.raises(InputError, match=match):
             loop.train(bad, tmp_path / "bad", str(data), progress=False)
@@ -451,7 +455,7 @@ def test_last_selection_keeps_the_newest_epoch_over_a_better_validation(
     cfg, _ = scripted_validation(monkeypatch, per_stage=True)
     cfg = override(cfg, ["train.checkpoint_selection=last", "train.early_stopping_patience=null"])
     out = loop.train(cfg, tmp_path / "run", samples, progress=False)
-    assert out["status"] == "done" and out["best"] == {loop.LAST_METRIC: -float(out["step"])}
+    assert out["status"] == "done" and out["best"] == {}
     ck = Checkpointer(tmp_path / "run")
     assert ck.best.best_step() == ck.latest_step() == out["step"]
     ck.close()

@@ -64,9 +64,12 @@ def test_the_marked_best_checkpoint_follows_the_runs_selection():
     assert best_checkpoint_step(records) == 20  # the lowest validation
     assert best_checkpoint_step(records, selection="val") == 20
     assert best_checkpoint_step(records, selection="last") == 30  # the newest epoch
+    # A refit run logs a bare epoch record at every epoch's end; steps past the last one (an
+    # interrupted epoch) have no checkpoint behind them.
     no_val = [r for r in records if r["kind"] == "step"]
+    no_val += [{"kind": "epoch", "step": 10 * e, "epoch": e} for e in (1, 2)]
     assert best_checkpoint_step(no_val) is None
-    assert best_checkpoint_step(no_val, selection="last") == 30
+    assert best_checkpoint_step(no_val, selection="last") == 20
 
 
 def test_validation_panels_never_mix_units():

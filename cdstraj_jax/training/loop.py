@@ -29,9 +29,9 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from cdstraj_jax.config import Config, config_diff, to_dict
+from cdstraj_jax.config import Config, DataConfig, config_diff, to_dict
 from cdstraj_jax.data.augment import mirror_batch
-from cdstraj_jax.data.dataset import SampleDataset
+from cdstraj_jax.data.dataset import MANIFEST, SampleDataset
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.evaluation.evaluate import evaluate_params
 from cdstraj_jax.io import write_json
@@ -241,6 +241,21 @@ LAST_METRIC = "-step"
 newest epoch's is always the lowest and the checkpointer keeps it."""
 
 
+def _check_split(ds: SampleDataset, cfg: DataConfig) -> None:
+    """Raises if the samples were windowed with another explicit scene split than ``cfg``'s
+    (e.g. the ordinary windows trained with ``configs/ngsim_refit.py``, which would train on
+    the training scenes only and call it a refit). Samples of a hashed split (``None``, as the
+    SUMO pre-training windows) train under any config."""
+    have = ds.manifest["data_config"].get("split_scenes")
+    want = json.loads(json.dumps(cfg.split_scenes)) if cfg.split_scenes is not None else None
+    if have is not None and want is not None and have != want:
+        raise InputError(
+            ds.path / MANIFEST,
+            "field 'data_config.split_scenes': the samples were windowed with another scene "
+            "split than the config's data.split_scenes (window them with this config)",
+        )
+
+
 def init_from_run(
     state: TrainState,
     optimizer: optax.GradientTransformation,
@@ -437,6 +452,7 @@ def train(
         )
     ds = SampleDataset(data_dir)
     ds.check_compatible(cfg.data)
+    _check_split(ds, cfg.data)
     n_train = ds.num_samples("train")
     if n_train == 0:
         raise InputError(data_dir, "split 'train' has no samples")
@@ -583,6 +599,8 @@ def train(
                     log.write(rec)
                     metric = rec.get(tc.best_metric)
                 if select_last:
+                    if not (validate and n_val):  # so `cdstraj inspect` counts the epochs
+                        log.write({"kind": "epoch", "step": step_i, "epoch": epoch, "stage": stage})
                     # Every epoch's end replaces the best, so an interrupted run still has
                     # its newest epoch to evaluate.
                     ckpt.save_best(step_i, state, meta_at(epoch, 0), -float(step_i), LAST_METRIC)
@@ -612,6 +630,8 @@ def train(
         "step": step_i,
         "total_steps": total_steps,
         "workdir": str(workdir),
-        "best": {LAST_METRIC if select_last else tc.best_metric: best},
+        # Under "last" no validation value picks the checkpoint: nothing to report as best.
+        "best": {} if select_last else {tc.best_metric: best},
+        "checkpoint_selection": tc.checkpoint_selection or "val",
         "train_s": train_s(),
     }
