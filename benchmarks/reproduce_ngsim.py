@@ -380,14 +380,15 @@ def train_and_score(
     """
     from cdstraj_jax.evaluation.evaluate import evaluate_run
     from cdstraj_jax.training.checkpoint import Checkpointer
-    from cdstraj_jax.training.loop import train
+    from cdstraj_jax.training.loop import has_checkpoint, train
 
     finished = workdir / "trained.json"
     if finished.exists():  # trained (e.g. stopped early) but not yet scored
         done = json.loads(finished.read_text())
         summary, train_s, resume = done["summary"], done["train_s"], done["resumed"]
     else:
-        resume = (workdir / "checkpoints").exists()
+        # A run killed before its first save left an empty checkpoints/ and starts afresh.
+        resume = has_checkpoint(workdir)
         summary = train(cfg, str(workdir), str(samples), resume=resume, progress=False)
         # The loop's time over all of the run's sessions, so a resumed run is not counted
         # from its resume only.

@@ -557,6 +557,28 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     assert saved == [tmp_path / "F-s0.errors.npz"] * 2
 
 
+def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path, monkeypatch):
+    from cdstraj_jax.training import loop
+
+    calls = []
+
+    def fake_train(cfg, workdir, data, *, resume, progress):
+        calls.append(resume)
+        return {"status": "interrupted", "step": 0, "train_s": 1.0}
+
+    monkeypatch.setattr(loop, "train", fake_train)
+    run = tmp_path / "run"
+    (run / "checkpoints" / "last").mkdir(parents=True)  # what orbax leaves before a save
+    args = ("F-s0", None, run, tmp_path / "samples", tmp_path / "F-s0.json", {})
+    with pytest.raises(SystemExit):  # interrupted: "rerun to resume"
+        reproduce_ngsim.train_and_score(*args)
+    (run / "checkpoints" / "last" / "7").mkdir()  # a saved step
+    with pytest.raises(SystemExit):
+        reproduce_ngsim.train_and_score(*args)
+    assert calls == [False, True]
+    assert not loop.has_checkpoint(tmp_path / "nothing")
+
+
 def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monkeypatch):
     from cdstraj_jax.evaluation import evaluate
     from cdstraj_jax.training import checkpoint

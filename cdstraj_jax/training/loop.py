@@ -379,6 +379,13 @@ class MetricsLog:
             self.tb.close()
 
 
+def has_checkpoint(workdir: str | Path) -> bool:
+    """Whether ``workdir`` holds a checkpoint to resume from (a run killed before its first save
+    leaves an empty ``checkpoints/last``, which is nothing to resume)."""
+    last = Path(workdir) / "checkpoints" / "last"
+    return last.is_dir() and any(last.iterdir())
+
+
 def prepare_workdir(workdir: Path, cfg: Config, *, resume: bool) -> None:
     """Checks ``workdir`` against ``cfg`` before any work; writes ``config.json``.
 
@@ -397,9 +404,7 @@ def prepare_workdir(workdir: Path, cfg: Config, *, resume: bool) -> None:
                 f"workdir was made with another config ('{key}': {a!r} there, {b!r} now; "
                 f"{len(diff)} difference(s)); use a new --workdir",
             )
-    has_ckpt = (workdir / "checkpoints" / "last").is_dir() and any(
-        (workdir / "checkpoints" / "last").iterdir()
-    )
+    has_ckpt = has_checkpoint(workdir)
     if has_ckpt and not resume:
         raise InputError(
             workdir, "holds checkpoints; pass --resume to continue it, or use a new --workdir"
