@@ -191,8 +191,9 @@ def make_train_step(
 
 @functools.lru_cache(maxsize=8)
 def compiled_steps(cfg: Config, total_steps: int, devices: tuple) -> tuple:
-    """``(optimizer, {stage: step})`` for a config, cached so that runs of the same config in
-    one process (a resume, a seed sweep) compile once."""
+    """``(optimizer, mesh, {stage: step})`` for a config, cached so that runs of the same
+    config in one process (a resume) compile once. Runs that differ in any key, the seed
+    included, compile again: the parameters carry the whole config as static metadata."""
     optimizer = make_optimizer(cfg, total_steps)
     mesh = make_mesh(devices) if len(devices) > 1 else None
     return optimizer, mesh, {s: make_train_step(cfg, optimizer, s, mesh) for s in STAGES}
