@@ -62,6 +62,7 @@ tables from the JSON files. The tables go between the ``reproduce_ngsim`` marker
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -322,18 +323,34 @@ def pretrain_config(base, args):
     return dataclasses.replace(cfg, name=f"{base.name}-sumo-pretrain")
 
 
+@contextlib.contextmanager
+def locked(out: Path):
+    """Holds an exclusive lock on ``out``'s data (``out/.data.lock``) while a block makes it,
+    so invocations split over processes (``--only`` one run each) convert and window once: a
+    second windowing would swap the directory under the first one's training."""
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".data.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def prepare_data(name: str, out: Path, cfg) -> Path:
     """Converts and windows one data set (cached); returns the sample directory."""
     from cdstraj_jax.data.pipeline import convert, make_windows
 
-    out.mkdir(parents=True, exist_ok=True)
     tracks, samples = out / "tracks.parquet", out / "samples"
     t0 = time.perf_counter()
-    if not tracks.exists():
-        inputs = [str(shared_data() / d) for d in DATASETS[name][1]]
-        convert("commonroad", inputs, tracks)
-    if not samples.exists():
-        make_windows(tracks, samples, cfg.data)
+    with locked(out):
+        if not tracks.exists():
+            inputs = [str(shared_data() / d) for d in DATASETS[name][1]]
+            convert("commonroad", inputs, tracks)
+        if not samples.exists():
+            make_windows(tracks, samples, cfg.data)
     print(f"[{name}] data ready in {time.perf_counter() - t0:.1f} s", flush=True)
     return samples
 
@@ -344,8 +361,9 @@ def prepare_refit(out: Path, cfg) -> Path:
     from cdstraj_jax.data.pipeline import make_windows
 
     samples = out / "refit-samples"
-    if not samples.exists():
-        make_windows(out / "tracks.parquet", samples, cfg.data)
+    with locked(out):
+        if not samples.exists():
+            make_windows(out / "tracks.parquet", samples, cfg.data)
     return samples
 
 
@@ -362,7 +380,9 @@ def prepare_sumo(out: Path, cfg, tracks: str | None = None, t0_stride: int | Non
     from cdstraj_jax.data.pipeline import make_windows
 
     samples = out / "sumo-samples"
-    if not samples.exists():
+    with locked(out):
+        if samples.exists():
+            return samples
         data = dataclasses.replace(cfg.data, split_scenes=None)
         if t0_stride is not None:
             data = dataclasses.replace(data, t0_stride=t0_stride, eval_t0_stride=t0_stride)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -714,6 +715,32 @@ def test_a_refit_that_cannot_train_is_refused_before_any_work(tmp_path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
     assert not out.exists() and not (tmp_path / "r.md").exists()  # nothing was done
+
+
+def test_concurrent_invocations_window_the_data_once(tmp_path, monkeypatch):
+    import threading
+
+    from cdstraj_jax.data import pipeline
+
+    calls = []
+
+    def slow_windows(tracks, samples, cfg):
+        calls.append(samples)
+        time.sleep(0.3)  # long enough for the other thread to find nothing there yet
+        samples.mkdir()
+
+    monkeypatch.setattr(pipeline, "make_windows", slow_windows)
+    out = tmp_path / "us101"
+    out.mkdir()
+    cfg = type("Cfg", (), {"data": None})()
+    threads = [
+        threading.Thread(target=reproduce_ngsim.prepare_refit, args=(out, cfg)) for _ in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [out / "refit-samples"]
 
 
 def test_render_gives_the_refit_seeds_their_own_row():
