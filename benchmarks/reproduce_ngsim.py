@@ -546,15 +546,42 @@ def is_cached(path: Path, config: dict) -> bool:
     return True
 
 
+def plan(name: str, args) -> tuple:
+    """``(base config, [(run name, overrides, the config it trains), ...])`` of data set
+    ``name``, in the order :func:`experiments` runs them: a fine-tuning starts from the
+    pre-training's best checkpoint, with the ``--finetune-set`` keys, which the pre-training
+    does not see.
+
+    Raises:
+        InputError: a run whose config is refused (named), or an unknown ``--finetune-set`` key.
+    """
+    from cdstraj_jax.config import load_config, override
+    from cdstraj_jax.errors import InputError
+
+    base = load_config(str(REPO / DATASETS[name][0]), args.set)
+    fine = finetune_sets(args)
+    override(base, fine)  # an unknown key or bad value fails before any work
+    out = Path(args.out) / name
+    runs = []
+    for run_name, overrides in experiments(args):
+        try:
+            cfg = run_config(base, overrides)
+        except InputError as e:
+            raise InputError(e.path, f"{run_name} ({name}): {e.message}") from None
+        pre = overrides.get("pretrain")
+        if pre:
+            cfg = override(cfg, [*fine, f"train.init_from={out / 'runs' / pre}"])
+        runs.append((run_name, overrides, cfg))
+    return base, runs
+
+
 def run_dataset(name: str, args, meta) -> None:
-    from cdstraj_jax.config import load_config, override, to_dict
+    from cdstraj_jax.config import to_dict
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation.evaluate import evaluate_baseline
 
-    cfg_path, _ = DATASETS[name]
-    base = load_config(str(REPO / cfg_path), args.set)
+    base, runs = plan(name, args)
     fine_sets = finetune_sets(args)
-    override(base, fine_sets)  # an unknown key or bad value fails before any work
     out = Path(args.out) / name
     samples = prepare_data(name, out, base)
     for b in ("cv", "ca"):
@@ -564,15 +591,11 @@ def run_dataset(name: str, args, meta) -> None:
             path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
             errors_path(path).unlink(missing_ok=True)  # a new record: its errors are stale
         backfill_errors(b, samples, path)
-    for run_name, overrides in experiments(args):
+    for run_name, overrides, run_cfg in runs:
         result_path = out / f"{run_name}.json"
-        cfg = run_config(base, overrides)
         pre = overrides.get("pretrain")
         pre_dir = out / "runs" / pre if pre else None
-        # What the run trains: fine-tuning starts from the pre-training's best checkpoint,
-        # with the --finetune-set keys, which the pre-training does not see.
         fine = fine_sets if pre else []
-        run_cfg = override(cfg, [*fine, f"train.init_from={pre_dir}"]) if pre else cfg
         if is_cached(result_path, to_dict(run_cfg)):
             workdir = out / "runs" / run_name
             if (workdir / "checkpoints").exists():
@@ -1266,18 +1289,10 @@ def check_plan(args) -> None:
     Raises:
         InputError: the first run whose config is refused.
     """
-    from cdstraj_jax.config import load_config, override
     from cdstraj_jax.errors import InputError
 
-    fine = finetune_sets(args)
     for name in args.dataset:
-        base = load_config(str(REPO / DATASETS[name][0]), args.set)
-        for run_name, overrides in experiments(args):
-            try:
-                cfg = run_config(base, overrides)
-            except InputError as e:
-                raise InputError(e.path, f"{run_name} ({name}): {e.message}") from None
-            cfg = override(cfg, fine) if overrides.get("pretrain") else cfg
+        for run_name, _, cfg in plan(name, args)[1]:
             if cfg.train.checkpoint_selection == "last" and (
                 cfg.train.early_stopping_patience is not None
             ):

@@ -188,15 +188,13 @@ def group_validation_keys(keys) -> dict[str, list[str]]:
 def best_checkpoint_step(
     records: list[dict], best_metric: str = TrainConfig.best_metric, selection: str | None = None
 ) -> int | None:
-    """The step of the checkpoint a run keeps as its best, from its metrics records: the epoch
-    with the lowest ``best_metric`` (the first of equal values, as the checkpointer keeps), or
-    under ``train.checkpoint_selection="last"`` the newest epoch record's (every epoch's end
-    logs one there, validated or not). ``None`` if nothing says."""
+    """The step of the checkpoint a run keeps as its best, from its metrics records
+    (:func:`cdstraj_jax.training.summary.best_epoch`); ``None`` if nothing says."""
+    from cdstraj_jax.training.summary import best_epoch
+
     epochs = [r for r in records if r.get("kind") == "epoch"]
-    if selection == "last":
-        return max(r["step"] for r in epochs) if epochs else None
-    scored = [r for r in epochs if r.get(best_metric) is not None]
-    return min(scored, key=lambda r: r[best_metric])["step"] if scored else None
+    i = best_epoch(epochs, best_metric, selection)
+    return None if i is None else epochs[i]["step"]
 
 
 def plot_training_curves(

@@ -589,8 +589,9 @@ def train(
                 start_batch = 0
                 epoch += 1
                 validate = epoch % tc.eval_every_epochs == 0 or epoch == epochs
+                validated = validate and n_val > 0
                 metric = None
-                if validate and n_val:
+                if validated:
                     val = evaluate_params(
                         state.eval_params,
                         ds,
@@ -605,7 +606,7 @@ def train(
                     log.write(rec)
                     metric = rec.get(tc.best_metric)
                 if select_last:
-                    if not (validate and n_val):  # so `cdstraj inspect` counts the epochs
+                    if not validated:  # so `cdstraj inspect` counts the epochs
                         log.write({"kind": "epoch", "step": step_i, "epoch": epoch, "stage": stage})
                     # Every epoch's end replaces the best, so an interrupted run still has
                     # its newest epoch to evaluate.

@@ -25,6 +25,19 @@ def is_run(path: str | os.PathLike) -> bool:
     return (p / METRICS).is_file() and (p / "config.json").is_file()
 
 
+def best_epoch(
+    epochs: list[dict], best_metric: str = "val_rmse_mean_m", selection: str | None = None
+) -> int | None:
+    """Which of a run's epoch records holds the checkpoint it keeps as its best (an index into
+    ``epochs``): the lowest ``best_metric`` (the first of equal values, as the checkpointer
+    keeps the first new best), or under ``train.checkpoint_selection="last"`` the newest epoch
+    record (every epoch's end logs one there, validated or not). ``None`` if none says."""
+    if selection == "last":
+        return len(epochs) - 1 if epochs else None
+    scored = [i for i, r in enumerate(epochs) if r.get(best_metric) is not None]
+    return min(scored, key=lambda i: epochs[i][best_metric]) if scored else None
+
+
 def summarize_run(workdir: str | os.PathLike) -> dict:
     """The run's epochs, its best validation epoch and how it ended.
 
@@ -32,8 +45,8 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
         ``{"path", "best_metric", "checkpoint_selection", "planned_epochs", "epochs_run",
         "stopped_early", "best": {"epoch", "stage", "step", "val_rmse_m": {"1s": ...},
         "val_rmse_mean_m", "val_nll"}, "epochs": [the same per epoch]}``; RMSE in metres, NLL
-        in nats. Under ``train.checkpoint_selection="last"`` the best is the newest validated
-        epoch (``None`` when the run had no validation split).
+        in nats. Under ``train.checkpoint_selection="last"`` the best is the newest epoch
+        (:func:`best_epoch`).
 
     Raises:
         InputError: no metrics log, or a line of it that is not JSON.
@@ -67,11 +80,8 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
         for r in epochs
     ]
     selection = train.get("checkpoint_selection") or "val"
-    scored = [r for r in rows if r[metric] is not None]
-    # The first of equal values, as the checkpointer keeps the first new best.
-    best = min(scored, key=lambda r: r[metric]) if scored else None
-    if selection == "last":  # the newest epoch's checkpoint, whatever its validation says
-        best = rows[-1] if rows else None
+    i = best_epoch(epochs, metric, selection)
+    best = None if i is None else rows[i]
     planned = int(train.get("mse_epochs", 0)) + int(train.get("nll_epochs", 0))
     run = rows[-1]["epoch"] if rows else 0
     return {
