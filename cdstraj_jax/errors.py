@@ -23,6 +23,17 @@ class InputError(ValueError):
         self.message = " ".join(str(message).split())
         super().__init__(f"{self.path}: {self.message}" if self.path else self.message)
 
+    def __reduce__(self):
+        # Raised in a worker process, it must unpickle in the parent with both arguments
+        # (subclasses included, whatever their own signature).
+        return (_restore, (type(self), self.path, self.message))
+
+
+def _restore(cls, path, message):
+    error = cls.__new__(cls)
+    InputError.__init__(error, path, message)
+    return error
+
 
 class TrainingDiverged(RuntimeError):
     """A non-finite loss or gradient: training stops, keeping the last good checkpoint."""

@@ -12,7 +12,10 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +23,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cdstraj_jax.config import DataConfig, to_dict
-from cdstraj_jax.data.windows import LAT_CLASSES, LON_CLASSES, grid_scene, iter_scene_rows
-from cdstraj_jax.data.windows import scene_samples as _scene_samples
+from cdstraj_jax.data.chunks import PARALLEL_MIN_ROWS, Windower
+from cdstraj_jax.data.sample_stats import SplitStats
+from cdstraj_jax.data.track_store import open_tracks, scene_names
+from cdstraj_jax.data.windows import LAT_CLASSES, LON_CLASSES
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.io import atomic_dir, sha256_files, write_json
 
@@ -65,7 +70,12 @@ def sample_arrays(cfg: DataConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]
     }
 
 
-def _arrow_schema(cfg: DataConfig) -> pa.Schema:
+ROW_GROUP = 512
+"""Samples per Parquet row group of a shard: the unit the loader reads (about 8 MB)."""
+
+
+def sample_schema(cfg: DataConfig) -> pa.Schema:
+    """The Arrow schema of a sample shard."""
     fields = [pa.field(k, t) for k, t in SCALAR_COLUMNS.items()]
     for name, (shape, dtype) in sample_arrays(cfg).items():
         fields.append(pa.field(name, pa.list_(pa.from_numpy_dtype(dtype), int(np.prod(shape)))))
@@ -76,8 +86,8 @@ def _arrow_schema(cfg: DataConfig) -> pa.Schema:
     return pa.schema(fields, metadata=meta)
 
 
-def _to_arrow(samples: dict, cfg: DataConfig) -> pa.Table:
-    schema = _arrow_schema(cfg)
+def to_arrow(samples: dict, schema: pa.Schema) -> pa.Table:
+    """Samples (column arrays, leading ``[n]`` axis) as a table of :func:`sample_schema`."""
     arrays = []
     for field in schema:
         v = samples[field.name]
@@ -127,120 +137,118 @@ def assign_splits(scenes, cfg: DataConfig) -> dict[str, str]:
     return out
 
 
-class _Stats:
-    """Running counts and the train split's normalisation statistics."""
-
-    def __init__(self):
-        self.count = 0
-        self.lat = np.zeros(len(LAT_CLASSES), np.int64)
-        self.lon = np.zeros(len(LON_CLASSES), np.int64)
-        self.full_future = 0
-        self.scenes: set[str] = set()
-        self.agents: set[tuple[str, int]] = set()
-        self.moments = {}
-
-    def add(self, s: dict):
-        self.count += len(s["agent_id"])
-        self.lat += np.bincount(s["lat_maneuver"], minlength=len(LAT_CLASSES))
-        self.lon += np.bincount(s["lon_maneuver"], minlength=len(LON_CLASSES))
-        self.full_future += int(s["fut_mask"].all(1).sum())
-        self.scenes.update(s["scene"].tolist())
-        self.agents.update(zip(s["scene"].tolist(), s["agent_id"].tolist(), strict=True))
-        for key, mkey in (
-            ("hist", "hist_mask"),
-            ("fut", "fut_mask"),
-            ("nbr_hist", "nbr_hist_mask"),
-        ):
-            x = s[key][s[mkey]].astype(np.float64)
-            m = self.moments.setdefault(key, np.zeros((3, 2)))
-            m += np.stack([np.full(2, len(x)), x.sum(0), (x**2).sum(0)])
-
-    def summary(self) -> dict:
-        return {
-            "samples": self.count,
-            "scenes": sorted(self.scenes),
-            "agents": len(self.agents),
-            "full_future": self.full_future,
-            "lat_maneuver": dict(zip(LAT_CLASSES, self.lat.tolist(), strict=True)),
-            "lon_maneuver": dict(zip(LON_CLASSES, self.lon.tolist(), strict=True)),
-        }
-
-    def normalization(self) -> dict:
-        out = {}
-        for key, (n, s1, s2) in self.moments.items():
-            n = np.maximum(n, 1)
-            mean = s1 / n
-            std = np.sqrt(np.maximum(s2 / n - mean**2, 0.0))
-            out[key] = {"mean": mean.tolist(), "std": std.tolist()}
-        return out
-
-
 class _ShardWriter:
-    def __init__(self, directory: Path, split: str, cfg: DataConfig):
-        self.dir, self.split, self.cfg = directory, split, cfg
-        self.pending: list[dict] = []
+    """Packs a split's samples, in order, into shards of ``shard_size`` samples.
+
+    Shards are encoded on ``pool``'s threads (Parquet encoding releases the GIL), so the
+    encoding of one shard overlaps the packing of the next.
+    """
+
+    def __init__(self, directory: Path, split: str, cfg: DataConfig, pool: ThreadPoolExecutor):
+        self.dir, self.split, self.cfg, self.pool = directory, split, cfg, pool
+        self.pending: list[pa.Table] = []
         self.pending_n = 0
         self.shards: list[str] = []
+        self.futures: deque[Future] = deque()
 
-    def add(self, s: dict):
-        self.pending.append(s)
-        self.pending_n += len(s["agent_id"])
+    def add(self, table: pa.Table):
+        self.pending.append(table)
+        self.pending_n += table.num_rows
         while self.pending_n >= self.cfg.shard_size:
             self._flush(self.cfg.shard_size)
 
     def _flush(self, n: int):
-        merged = {k: np.concatenate([p[k] for p in self.pending]) for k in self.pending[0]}
-        head = {k: v[:n] for k, v in merged.items()}
-        rest = {k: v[n:] for k, v in merged.items()}
+        merged = pa.concat_tables(self.pending)
         name = f"{self.split}-{len(self.shards):05d}.parquet"
-        pq.write_table(_to_arrow(head, self.cfg), self.dir / name, compression="zstd")
+        self.futures.append(self.pool.submit(write_shard, merged.slice(0, n), self.dir / name))
+        while len(self.futures) > 2:  # bounds the shards held in memory
+            self.futures.popleft().result()
         self.shards.append(name)
-        self.pending = [rest] if len(rest["agent_id"]) else []
-        self.pending_n = len(rest["agent_id"])
+        rest = merged.slice(n)
+        self.pending = [rest] if rest.num_rows else []
+        self.pending_n = rest.num_rows
 
     def close(self):
         if self.pending_n:
             self._flush(self.pending_n)
+        while self.futures:
+            self.futures.popleft().result()
+
+
+def write_shard(table: pa.Table, path: Path) -> None:
+    """Writes one sample shard (zstd; no dictionaries or statistics for the array columns,
+    which makes it smaller and faster to write and to read)."""
+    pq.write_table(
+        table,
+        path,
+        compression="zstd",
+        row_group_size=ROW_GROUP,
+        use_dictionary=["dataset", "scene"],
+        write_statistics=False,
+    )
+
+
+def default_workers() -> int:
+    """Worker processes for windowing: the CPUs this process may use, at most 8."""
+    return max(1, min(len(os.sched_getaffinity(0)), 8))
 
 
 def write_samples(
-    tracks: pa.Table,
+    tracks,
     out_dir: str | os.PathLike,
     cfg: DataConfig,
     *,
     source_paths=(),
     overwrite: bool = False,
+    workers: int | None = None,
 ) -> dict:
     """Windows a track table into a sample directory (atomically) and returns its manifest.
 
+    The table is read in pieces and windowed in time buckets (:mod:`cdstraj_jax.data.chunks`),
+    so memory does not grow with it; the samples and shards are those of windowing each scene
+    whole, in scene order.
+
     Args:
-        tracks: a validated track table.
+        tracks: a track table file (streamed), or a validated in-memory table.
         out_dir: the sample directory to create.
         cfg: windowing, grid, maneuver and split settings.
-        source_paths: the files ``tracks`` came from, hashed into the manifest.
+        source_paths: the files ``tracks`` came from, hashed into the manifest (default: the
+            table file).
         overwrite: replace an existing ``out_dir`` once the new one is complete.
+        workers: processes that window (default: :func:`default_workers`; tables under
+            ``PARALLEL_MIN_ROWS`` rows are windowed in this process).
     """
-    scenes = tracks.column("scene").unique().to_pylist()
+    in_memory = isinstance(tracks, pa.Table)
+    if not in_memory and not source_paths:
+        source_paths = [str(tracks)]
+    rows = tracks.num_rows if in_memory else open_tracks(tracks).metadata.num_rows
+    scenes = scene_names(tracks)
     split_of = assign_splits(scenes, cfg)
-    stats = {s: _Stats() for s in SPLITS}
-    scenes_without_samples = []
-    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-        writers = {s: _ShardWriter(tmp, s, cfg) for s in SPLITS}
-        for rows in iter_scene_rows(tracks):
-            scene = str(rows["scene"][0])
-            grid = grid_scene(rows, cfg, source=source_paths[0] if source_paths else None)
-            split = split_of[scene]
-            scfg = cfg
-            if split != "train" and cfg.eval_t0_stride is not None:
-                scfg = dataclasses.replace(cfg, t0_stride=cfg.eval_t0_stride)
-            samples = None if grid is None else _scene_samples(grid, scfg)
-            if samples is None:
-                scenes_without_samples.append(scene)
-                continue
-            writers[split].add(samples)
-            stats[split].add(samples)
+    if workers is None:
+        workers = default_workers() if rows >= PARALLEL_MIN_ROWS else 1
+    split_cfg = {}
+    if cfg.eval_t0_stride is not None:
+        eval_cfg = dataclasses.replace(cfg, t0_stride=cfg.eval_t0_stride)
+        split_cfg = {"val": eval_cfg, "test": eval_cfg}
+    stats = {s: SplitStats() for s in SPLITS}
+    schema = sample_schema(cfg)
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp, ThreadPoolExecutor(2) as pool:
+        writers = {s: _ShardWriter(tmp, s, cfg, pool) for s in SPLITS}
+        scratch = tmp / ".windowing"
+        windower = Windower(
+            tracks, cfg, split_of, scratch, schema, workers=workers, split_cfg=split_cfg
+        )
+        for task, samples_file, task_stats in windower:
+            if samples_file is not None:
+                with pa.memory_map(samples_file) as source:
+                    reader = pa.ipc.open_file(source)
+                    for i in range(reader.num_record_batches):
+                        writers[task.split].add(pa.Table.from_batches([reader.get_batch(i)]))
+                os.unlink(samples_file)
+            stats[task.split].merge(task_stats)
         for w in writers.values():
             w.close()
+        shutil.rmtree(scratch, ignore_errors=True)
         manifest = {
             "format": FORMAT,
             "version": FORMAT_VERSION,
@@ -250,10 +258,10 @@ def write_samples(
             "source": {
                 "files": [os.path.basename(p) for p in source_paths],
                 "sha256": sha256_files(source_paths) if source_paths else None,
-                "rows": int(tracks.num_rows),
+                "rows": int(rows),
                 "scenes": len(scenes),
             },
-            "scenes_without_samples": sorted(scenes_without_samples),
+            "scenes_without_samples": sorted(windower.scenes_without_samples),
             "splits": {s: {**stats[s].summary(), "shards": writers[s].shards} for s in SPLITS},
             "normalization": stats["train"].normalization(),
         }

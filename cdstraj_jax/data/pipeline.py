@@ -9,7 +9,8 @@ import os
 from cdstraj_jax.config import DataConfig
 from cdstraj_jax.data import formats
 from cdstraj_jax.data.dataset import summarize_samples, write_samples
-from cdstraj_jax.data.schema import read_tracks, summarize_tracks, write_tracks
+from cdstraj_jax.data.schema import summarize_tracks, write_tracks
+from cdstraj_jax.data.track_store import summarize_track_file
 from cdstraj_jax.errors import InputError
 
 
@@ -54,8 +55,7 @@ def make_windows(
     if os.path.exists(out_dir) and not overwrite:
         raise InputError(out_dir, "exists; pass --overwrite to replace it")
     cfg = DataConfig() if cfg is None else cfg
-    tracks = read_tracks(tracks_path)
-    write_samples(tracks, out_dir, cfg, source_paths=[str(tracks_path)], overwrite=overwrite)
+    write_samples(tracks_path, out_dir, cfg, source_paths=[str(tracks_path)], overwrite=overwrite)
     return summarize_samples(out_dir)
 
 
@@ -73,7 +73,7 @@ def inspect(path: str | os.PathLike) -> dict:
         raise InputError(path, "no such file or directory")
     if is_predictions(path):
         return summarize_predictions(path)
-    return {"path": str(path), **summarize_tracks(read_tracks(path))}
+    return {"path": str(path), **summarize_track_file(path)}
 
 
 def format_summary(summary: dict) -> str:

@@ -132,12 +132,18 @@ def _as_arrow(value) -> pa.Array:
     return pa.array(arr)
 
 
-def validate_tracks(table: pa.Table, *, source: str | os.PathLike | None = None) -> None:
+def validate_tracks(
+    table: pa.Table, *, source: str | os.PathLike | None = None, row_offset: int = 0
+) -> None:
     """Checks a track table; raises a one-line :class:`InputError` on the first problem.
 
     Checks: the schema; finite values in every float column; known agent types; sort order by
     (scene, agent_id) with frames strictly increasing and ``t`` increasing with them within an
     agent (so no duplicate (scene, agent_id, frame)); positive sizes; units plausible for metres.
+
+    Args:
+        row_offset: the file row of the table's first row (a piece of a larger file), added
+            to the row numbers in errors.
     """
     missing = [c for c in TRACK_COLUMNS if c not in table.column_names]
     if missing:
@@ -148,7 +154,7 @@ def validate_tracks(table: pa.Table, *, source: str | os.PathLike | None = None)
             raise InputError(source, f"column '{field.name}' has type {got}, expected {field.type}")
         if not field.nullable and table.column(field.name).null_count:
             row = int(np.flatnonzero(table.column(field.name).is_null().to_numpy(False))[0])
-            raise InputError(source, f"column '{field.name}' row {row}: null value")
+            raise InputError(source, f"column '{field.name}' row {row + row_offset}: null value")
     if table.num_rows == 0:
         raise InputError(source, "track table is empty")
     for name in _FLOAT_COLUMNS:
@@ -156,66 +162,80 @@ def validate_tracks(table: pa.Table, *, source: str | os.PathLike | None = None)
         bad = ~np.isfinite(col)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise InputError(source, f"column '{name}' row {row}: value {col[row]} is not finite")
+            raise InputError(
+                source,
+                f"column '{name}' row {row + row_offset}: value {col[row]} is not finite",
+            )
     for name in ("length", "width"):
         col = table.column(name).to_numpy()
         if (col <= 0).any():
             row = int(np.flatnonzero(col <= 0)[0])
-            raise InputError(source, f"column '{name}' row {row}: value {col[row]} is not > 0 m")
+            raise InputError(
+                source,
+                f"column '{name}' row {row + row_offset}: value {col[row]} is not > 0 m",
+            )
     lane = table.column("lane")
     bad_lane = pc.fill_null(pc.less(lane, 1), False).to_numpy(zero_copy_only=False)
     if bad_lane.any():
         row = int(np.flatnonzero(bad_lane)[0])
         raise InputError(
             source,
-            f"column 'lane' row {row}: value {lane[row]} (lanes count from 1; null = unknown)",
+            f"column 'lane' row {row + row_offset}: value {lane[row]} (lanes count from 1; "
+            "null = unknown)",
         )
     types = pc.unique(table.column("agent_type")).to_pylist()
     unknown = sorted(set(types) - set(AGENT_TYPES))
     if unknown:
         raise InputError(source, f"column 'agent_type': unknown value(s) {unknown}")
 
-    scenes = table.column("scene").to_numpy(zero_copy_only=False)
-    agent = table.column("agent_id").to_numpy()
-    frame = table.column("frame").to_numpy()
-    t = table.column("t").to_numpy()
-    if table.num_rows > 1:
-        same_scene = scenes[1:] == scenes[:-1]
+    n = table.num_rows
+    if n > 1:
+        # Arrow compares the strings; numpy would first make a Python object per row.
+        sc = table.column("scene").combine_chunks()
+        same_scene = pc.equal(sc.slice(1), sc.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        scene_back = pc.less(sc.slice(1), sc.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        agent = table.column("agent_id").to_numpy()
+        frame = table.column("frame").to_numpy()
+        t = table.column("t").to_numpy()
         same_agent = same_scene & (agent[1:] == agent[:-1])
-        order_bad = (~same_scene & (scenes[1:] < scenes[:-1])) | (
-            same_scene & (agent[1:] < agent[:-1])
-        )
+        order_bad = (~same_scene & scene_back) | (same_scene & (agent[1:] < agent[:-1]))
+
+        def where(row):
+            return f"agent {agent[row]} in scene '{sc[row].as_py()}'"
+
         if order_bad.any():
             row = int(np.flatnonzero(order_bad)[0]) + 1
-            raise InputError(source, f"row {row}: rows are not sorted by (scene, agent_id, frame)")
+            raise InputError(
+                source, f"row {row + row_offset}: rows are not sorted by (scene, agent_id, frame)"
+            )
         dup = same_agent & (frame[1:] == frame[:-1])
         if dup.any():
             row = int(np.flatnonzero(dup)[0]) + 1
             raise InputError(
                 source,
-                f"column 'frame' row {row}: duplicate frame {frame[row]} for agent "
-                f"{agent[row]} in scene '{scenes[row]}'",
+                f"column 'frame' row {row + row_offset}: duplicate frame {frame[row]} for "
+                f"{where(row)}",
             )
         back = same_agent & (frame[1:] < frame[:-1])
         if back.any():
             row = int(np.flatnonzero(back)[0]) + 1
             raise InputError(
                 source,
-                f"column 'frame' row {row}: frame {frame[row]} is not after {frame[row - 1]} "
-                f"for agent {agent[row]} in scene '{scenes[row]}' (frames must increase)",
+                f"column 'frame' row {row + row_offset}: frame {frame[row]} is not after "
+                f"{frame[row - 1]} for {where(row)} (frames must increase)",
             )
         t_back = same_agent & (t[1:] <= t[:-1])
         if t_back.any():
             row = int(np.flatnonzero(t_back)[0]) + 1
             raise InputError(
                 source,
-                f"column 't' row {row}: time {t[row]} s does not increase with frame for agent "
-                f"{agent[row]} in scene '{scenes[row]}'",
+                f"column 't' row {row + row_offset}: time {t[row]} s does not increase with "
+                f"frame for {where(row)}",
             )
-    _check_units(table, source)
+    _check_units(table, source, row_offset)
 
 
-def _check_units(table: pa.Table, source) -> None:
+def _check_units(table: pa.Table, source, row_offset: int = 0) -> None:
     width = float(np.median(table.column("width").to_numpy()))
     length = float(np.median(table.column("length").to_numpy()))
     if width > _MAX_MEDIAN_WIDTH_M or length > _MAX_MEDIAN_LENGTH_M:
@@ -229,8 +249,8 @@ def _check_units(table: pa.Table, source) -> None:
         row = int(np.argmax(speed))
         raise InputError(
             source,
-            f"column 'vx'/'vy' row {row}: speed {speed[row]:.1f} m/s exceeds {_MAX_SPEED_M_S} "
-            "m/s (wrong units?)",
+            f"column 'vx'/'vy' row {row + row_offset}: speed {speed[row]:.1f} m/s exceeds "
+            f"{_MAX_SPEED_M_S} m/s (wrong units?)",
         )
 
 
@@ -321,13 +341,16 @@ def velocity_from_positions(t, x, y, group) -> tuple[np.ndarray, np.ndarray]:
     return vx, vy
 
 
-def summarize_tracks(table: pa.Table) -> dict:
-    """A summary of a track table: scenes, agents, rows, duration, lane changes, agent types."""
-    scene = table.column("scene").to_numpy(zero_copy_only=False)
+def partial_track_summary(table: pa.Table) -> dict:
+    """The additive parts of :func:`summarize_tracks` for a table of whole agents."""
+    codes = pc.dictionary_encode(table.column("scene").combine_chunks()).indices
+    scene = codes.to_numpy(zero_copy_only=False)
     agent = table.column("agent_id").to_numpy()
     t = table.column("t").to_numpy()
-    lane = table.column("lane").to_numpy(zero_copy_only=False)
-    lane = np.where(table.column("lane").is_null().to_numpy(False), np.nan, lane).astype(float)
+    lane_col = table.column("lane")
+    lane = np.where(
+        lane_col.is_null().to_numpy(False), np.nan, lane_col.fill_null(0).to_numpy()
+    ).astype(float)
     new_agent = np.ones(len(agent), bool)
     new_agent[1:] = (scene[1:] != scene[:-1]) | (agent[1:] != agent[:-1])
     starts = np.flatnonzero(new_agent)
@@ -339,16 +362,44 @@ def summarize_tracks(table: pa.Table) -> dict:
     types = pc.value_counts(table.column("agent_type")).to_pylist()
     return {
         "rows": int(table.num_rows),
-        "datasets": sorted(set(pc.unique(table.column("dataset")).to_pylist())),
-        "scenes": int(len(np.unique(scene))),
+        "datasets": set(pc.unique(table.column("dataset")).to_pylist()),
+        "scenes": set(pc.unique(table.column("scene")).to_pylist()),
         "agents": int(len(starts)),
-        "duration_s": {
-            "total_agent_s": float(durations.sum()),
-            "mean_per_agent_s": float(durations.mean()),
-            "max_per_agent_s": float(durations.max()),
-        },
-        "lane_known_fraction": float(np.isfinite(lane).mean()),
+        "total_agent_s": float(durations.sum()),
+        "max_per_agent_s": float(durations.max()),
+        "lane_known": int(np.isfinite(lane).sum()),
         "lane_changes": int(changed.sum()),
         "agents_with_lane_change": int(len(np.unique(np.cumsum(new_agent)[changed]))),
         "agent_types": {d["values"]: int(d["counts"]) for d in types},
     }
+
+
+def merge_track_summaries(parts: list[dict]) -> dict:
+    """:func:`summarize_tracks` from the :func:`partial_track_summary` of disjoint agents."""
+    rows = sum(p["rows"] for p in parts)
+    agents = sum(p["agents"] for p in parts)
+    total = float(sum(p["total_agent_s"] for p in parts))
+    types: dict[str, int] = {}
+    for p in parts:
+        for k, v in p["agent_types"].items():
+            types[k] = types.get(k, 0) + v
+    return {
+        "rows": rows,
+        "datasets": sorted(set().union(*(p["datasets"] for p in parts))),
+        "scenes": len(set().union(*(p["scenes"] for p in parts))),
+        "agents": agents,
+        "duration_s": {
+            "total_agent_s": total,
+            "mean_per_agent_s": total / max(agents, 1),
+            "max_per_agent_s": max(p["max_per_agent_s"] for p in parts),
+        },
+        "lane_known_fraction": sum(p["lane_known"] for p in parts) / max(rows, 1),
+        "lane_changes": sum(p["lane_changes"] for p in parts),
+        "agents_with_lane_change": sum(p["agents_with_lane_change"] for p in parts),
+        "agent_types": dict(sorted(types.items(), key=lambda kv: -kv[1])),
+    }
+
+
+def summarize_tracks(table: pa.Table) -> dict:
+    """A summary of a track table: scenes, agents, rows, duration, lane changes, agent types."""
+    return merge_track_summaries([partial_track_summary(table)])

@@ -35,18 +35,31 @@ LON_CLASSES = ("normal", "braking")
 
 @dataclasses.dataclass
 class SceneGrid:
-    """One scene resampled onto the base grid.
+    """One scene, or one time window of it, resampled onto the base grid.
+
+    Grid frame ``G`` (an absolute frame number) is at ``t = G / base_hz``; the arrays hold the
+    frames ``frame0 .. frame0 + n - 1`` of the agents present in them. A whole scene has
+    ``frame0 == scene_frame0``; a time window of it (:mod:`cdstraj_jax.data.chunks`) carries
+    the scene's own bounds, so that every rule that depends on them (the ``t0`` lattice, the
+    end of the recording, an agent's first and last frame) gives what the whole scene gives.
 
     Attributes:
         scene: scene name.
         dataset: source family.
         agent_ids: ``[A]`` agent ids.
-        t_start: time of grid frame 0, seconds.
+        t_start: time of the scene's first grid frame ``scene_frame0``, seconds.
         dt: base grid step, seconds.
-        pos: ``[A, G, 2]`` positions, metres (NaN where absent).
-        heading: ``[A, G]`` yaw, radians.
-        lane: ``[A, G]`` lane index, -1 unknown or absent.
-        present: ``[A, G]`` bool.
+        pos: ``[A, n, 2]`` positions, metres (NaN where absent).
+        heading: ``[A, n]`` yaw, radians.
+        lane: ``[A, n]`` lane index, -1 unknown or absent.
+        present: ``[A, n]`` bool.
+        frame0: absolute grid frame of column 0.
+        scene_frame0: the scene's first grid frame (``t0`` candidates lie on
+            ``scene_frame0 + (hist_len - 1) * stride + k * t0_stride``).
+        scene_frames: grid frames of the whole scene (a frame at or after
+            ``scene_frame0 + scene_frames`` is beyond the recording).
+        first, last: ``[A]`` each agent's first and last present grid frame in the whole
+            scene, absolute.
     """
 
     scene: str
@@ -58,6 +71,21 @@ class SceneGrid:
     heading: np.ndarray
     lane: np.ndarray
     present: np.ndarray
+    frame0: int = 0
+    scene_frame0: int = 0
+    scene_frames: int = -1
+    first: np.ndarray | None = None
+    last: np.ndarray | None = None
+
+    def __post_init__(self):
+        n_agents, n = self.present.shape
+        if self.scene_frames < 0:
+            self.scene_frames = n
+        if self.first is None or self.last is None:
+            any_ = self.present.any(1)
+            self.first = np.where(any_, np.argmax(self.present, 1), 0) + self.frame0
+            self.last = np.where(any_, n - 1 - np.argmax(self.present[:, ::-1], 1), 0)
+            self.last = self.last + self.frame0
 
 
 def to_agent(points, origin, rotation):
@@ -108,13 +136,130 @@ def _scene_dt(t, frame, agent, scene, source):
     return dt
 
 
-def grid_scene(rows: dict, cfg: DataConfig, *, source=None) -> SceneGrid | None:
-    """Resamples one scene's rows onto the ``base_hz`` grid.
+def check_rate(dt_src: float, scene: str, cfg: DataConfig, source=None) -> None:
+    """Raises if a scene sampled every ``dt_src`` seconds is too coarse for the samples."""
+    base_dt = 1.0 / cfg.base_hz
+    if dt_src > base_dt * (1 + 1e-6) and dt_src > 1.0 / cfg.sample_hz * (1 + 1e-6):
+        raise InputError(
+            source,
+            f"column 't': scene '{scene}' is sampled every {dt_src:.3f} s, coarser than the "
+            f"{1 / cfg.sample_hz:.3f} s of the samples",
+        )
+
+
+def grid_points(rows: dict, cfg: DataConfig, dt_src: float) -> dict[str, np.ndarray]:
+    """Resamples whole agents' rows onto the ``base_hz`` grid, as sparse points.
 
     Grid frame ``g`` is at ``t = g / base_hz``. A source frame on the grid (10 Hz, 50 Hz, ...)
     is taken as it is; otherwise (25 Hz highD) positions, heading (unwrapped) and lane
     (previous frame) are interpolated linearly between the two source frames around it, never
     across a gap of more than one source frame and never beyond an agent's first/last frame.
+    Each agent is resampled from its own rows only, so the agents of a scene can be gridded
+    in any batches that hold each agent whole.
+
+    Args:
+        rows: track-table columns as numpy arrays, sorted by (agent_id, frame), each agent's
+            rows all present.
+        cfg: the data config.
+        dt_src: the scene's source time step, seconds.
+
+    Returns:
+        ``agent [P]`` (index into ``agent_ids``), ``g [P]`` (absolute grid frame), ``x, y,
+        heading [P]`` and ``lane [P]`` (-1 unknown) of every present grid point, sorted by
+        (agent, g); per agent ``agent_ids [A]``, ``g_lo, g_hi [A]`` (first and last grid
+        frame in its time span, present or not), ``first, last [A]`` (first/last present
+        grid frame; -1 and -2 for an agent with none).
+    """
+    agent, t = rows["agent_id"], rows["t"]
+    base_dt = 1.0 / cfg.base_hz
+    starts = np.flatnonzero(np.r_[True, agent[1:] != agent[:-1]])
+    ends = np.r_[starts[1:], len(agent)]
+    g_lo = np.ceil(t[starts] / base_dt - 1e-6).astype(np.int64)
+    g_hi = np.floor(t[ends - 1] / base_dt + 1e-6).astype(np.int64)
+    x, y, hd = rows["x"], rows["y"], rows["heading"]
+    ln = rows["lane"]
+    first = np.full(len(starts), -1, np.int64)
+    last = np.full(len(starts), -2, np.int64)
+    parts = []
+    for a, (s, e) in enumerate(zip(starts, ends, strict=True)):
+        if g_hi[a] < g_lo[a]:
+            continue
+        gs = np.arange(g_lo[a], g_hi[a] + 1)
+        tg = gs * base_dt
+        ta = t[s:e]
+        j = np.clip(np.searchsorted(ta, tg - 1e-9, side="left"), 0, len(ta) - 1)
+        exact = np.abs(ta[j] - tg) < 1e-6
+        jl = np.clip(np.searchsorted(ta, tg, side="right") - 1, 0, len(ta) - 1)
+        jr = np.clip(jl + 1, 0, len(ta) - 1)
+        span = ta[jr] - ta[jl]
+        ok = exact | ((span > 0) & (span <= dt_src * 1.5 + 1e-9) & (ta[jl] <= tg) & (ta[jr] >= tg))
+        if not ok.any():
+            continue
+        w = np.where(exact | (span <= 0), 0.0, (tg - ta[jl]) / np.where(span > 0, span, 1.0))
+        il = np.where(exact, j, jl) + s
+        ir = np.where(exact, j, jr) + s
+        hu = np.unwrap(hd[s:e])
+        il, ir, w, gs = il[ok], ir[ok], w[ok], gs[ok]
+        first[a], last[a] = gs[0], gs[-1]
+        parts.append(
+            (
+                np.full(len(gs), a, np.int64),
+                gs,
+                x[il] * (1 - w) + x[ir] * w,
+                y[il] * (1 - w) + y[ir] * w,
+                hu[il - s] * (1 - w) + hu[ir - s] * w,
+                ln[il],
+            )
+        )
+    names = ("agent", "g", "x", "y", "heading", "lane")
+    dtypes = (np.int64, np.int64, np.float64, np.float64, np.float64, np.int32)
+    if parts:
+        out = {k: np.concatenate([p[i] for p in parts]) for i, k in enumerate(names)}
+    else:
+        out = {k: np.zeros(0, d) for k, d in zip(names, dtypes, strict=True)}
+    out["lane"] = out["lane"].astype(np.int32, copy=False)
+    out.update(agent_ids=agent[starts], g_lo=g_lo, g_hi=g_hi, first=first, last=last)
+    return out
+
+
+def dense_grid(
+    points: dict, agent_ids, first, last, frame0: int, frame1: int, meta: dict
+) -> SceneGrid:
+    """The :class:`SceneGrid` of frames ``[frame0, frame1)`` from sparse grid points.
+
+    Args:
+        points: ``agent, g, x, y, heading, lane`` as :func:`grid_points` returns them (only
+            the points inside the frames are used); ``agent`` indexes ``agent_ids``.
+        agent_ids, first, last: ``[A]`` per agent.
+        meta: ``scene, dataset, t_start, dt, scene_frame0, scene_frames``.
+    """
+    n_agents, n = len(agent_ids), frame1 - frame0
+    inside = (points["g"] >= frame0) & (points["g"] < frame1)
+    a, gi = points["agent"][inside], points["g"][inside] - frame0
+    pos = np.full((n_agents, n, 2), np.nan)
+    heading = np.full((n_agents, n), np.nan)
+    lane = np.full((n_agents, n), -1, dtype=np.int32)
+    present = np.zeros((n_agents, n), bool)
+    pos[a, gi, 0] = points["x"][inside]
+    pos[a, gi, 1] = points["y"][inside]
+    heading[a, gi] = points["heading"][inside]
+    lane[a, gi] = points["lane"][inside]
+    present[a, gi] = True
+    return SceneGrid(
+        agent_ids=np.asarray(agent_ids),
+        pos=pos,
+        heading=heading,
+        lane=lane,
+        present=present,
+        frame0=frame0,
+        first=np.asarray(first),
+        last=np.asarray(last),
+        **meta,
+    )
+
+
+def grid_scene(rows: dict, cfg: DataConfig, *, source=None) -> SceneGrid | None:
+    """Resamples one whole scene's rows onto the ``base_hz`` grid (see :func:`grid_points`).
 
     Args:
         rows: the scene's track-table columns as numpy arrays, sorted by (agent_id, frame).
@@ -128,58 +273,20 @@ def grid_scene(rows: dict, cfg: DataConfig, *, source=None) -> SceneGrid | None:
     dt_src = _scene_dt(t, frame, agent, scene, source)
     if dt_src is None:
         return None
+    check_rate(dt_src, scene, cfg, source)
+    pts = grid_points(rows, cfg, dt_src)
+    g0 = int(pts["g_lo"].min())
+    g1 = max(int(pts["g_hi"].max()) + 1, g0)
     base_dt = 1.0 / cfg.base_hz
-    if dt_src > base_dt * (1 + 1e-6) and dt_src > 1.0 / cfg.sample_hz * (1 + 1e-6):
-        raise InputError(
-            source,
-            f"column 't': scene '{scene}' is sampled every {dt_src:.3f} s, coarser than the "
-            f"{1 / cfg.sample_hz:.3f} s of the samples",
-        )
-    starts = np.flatnonzero(np.r_[True, agent[1:] != agent[:-1]])
-    ends = np.r_[starts[1:], len(agent)]
-    g_lo = np.ceil(t[starts] / base_dt - 1e-6).astype(np.int64)
-    g_hi = np.floor(t[ends - 1] / base_dt + 1e-6).astype(np.int64)
-    g0, g1 = int(g_lo.min()), int(g_hi.max()) + 1
-    n_agents, n_grid = len(starts), g1 - g0
-    pos = np.full((n_agents, n_grid, 2), np.nan)
-    heading = np.full((n_agents, n_grid), np.nan)
-    lane = np.full((n_agents, n_grid), -1, dtype=np.int32)
-    present = np.zeros((n_agents, n_grid), bool)
-    x, y, hd = rows["x"], rows["y"], rows["heading"]
-    ln = rows["lane"]
-    for a, (s, e) in enumerate(zip(starts, ends, strict=True)):
-        if g_hi[a] < g_lo[a]:
-            continue
-        gs = np.arange(g_lo[a], g_hi[a] + 1)
-        tg = gs * base_dt
-        ta = t[s:e]
-        j = np.clip(np.searchsorted(ta, tg - 1e-9, side="left"), 0, len(ta) - 1)
-        exact = np.abs(ta[j] - tg) < 1e-6
-        jl = np.clip(np.searchsorted(ta, tg, side="right") - 1, 0, len(ta) - 1)
-        jr = np.clip(jl + 1, 0, len(ta) - 1)
-        span = ta[jr] - ta[jl]
-        ok = exact | ((span > 0) & (span <= dt_src * 1.5 + 1e-9) & (ta[jl] <= tg) & (ta[jr] >= tg))
-        w = np.where(exact | (span <= 0), 0.0, (tg - ta[jl]) / np.where(span > 0, span, 1.0))
-        il = np.where(exact, j, jl) + s
-        ir = np.where(exact, j, jr) + s
-        hu = np.unwrap(hd[s:e])
-        gi = gs - g0
-        pos[a, gi, 0] = np.where(ok, x[il] * (1 - w) + x[ir] * w, np.nan)
-        pos[a, gi, 1] = np.where(ok, y[il] * (1 - w) + y[ir] * w, np.nan)
-        heading[a, gi] = np.where(ok, hu[il - s] * (1 - w) + hu[ir - s] * w, np.nan)
-        lane[a, gi] = np.where(ok, ln[il], -1)
-        present[a, gi] = ok
-    return SceneGrid(
-        scene=scene,
-        dataset=str(rows["dataset"][0]),
-        agent_ids=agent[starts],
-        t_start=g0 * base_dt,
-        dt=base_dt,
-        pos=pos,
-        heading=heading,
-        lane=lane,
-        present=present,
-    )
+    meta = {
+        "scene": scene,
+        "dataset": str(rows["dataset"][0]),
+        "t_start": g0 * base_dt,
+        "dt": base_dt,
+        "scene_frame0": g0,
+        "scene_frames": g1 - g0,
+    }
+    return dense_grid(pts, pts["agent_ids"], pts["first"], pts["last"], g0, g1, meta)
 
 
 def maneuver_labels(grid: SceneGrid, a, g, origin, rotation, cfg: DataConfig):
@@ -208,9 +315,9 @@ def maneuver_labels(grid: SceneGrid, a, g, origin, rotation, cfg: DataConfig):
         ``(lat, lon)``, ``[n]`` int8 each.
     """
     present = grid.present
-    n_grid = present.shape[1]
-    first = np.where(present.any(1), np.argmax(present, 1), 0)
-    last = np.where(present.any(1), n_grid - 1 - np.argmax(present[:, ::-1], 1), 0)
+    # The agent's first and last frame in the whole scene, in this grid's columns (they may
+    # lie outside a time window's columns; every frame clamped to them lies inside).
+    first, last = grid.first - grid.frame0, grid.last - grid.frame0
     fps = cfg.base_hz
 
     def clamp_to_present(target, lo, hi):
@@ -241,21 +348,56 @@ def maneuver_labels(grid: SceneGrid, a, g, origin, rotation, cfg: DataConfig):
     return lat, braking.astype(np.int8)
 
 
-def candidate_samples(grid: SceneGrid, cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
+def margins(cfg: DataConfig) -> tuple[int, int]:
+    """Grid frames before and after ``t0`` that a sample reads: ``(back, ahead)``.
+
+    The history, the future and the maneuver labels' windows (:func:`maneuver_labels`); a
+    time window of a scene that covers ``[lo - back, hi + ahead]`` windows every ``t0`` in
+    ``[lo, hi)`` exactly as the whole scene does.
+    """
+    fps = cfg.base_hz
+    back = max(
+        (cfg.hist_len - 1) * cfg.stride,
+        int(round(cfg.lat_window_s * fps)),
+        int(round(cfg.lon_hist_s * fps)),
+    )
+    ahead = max(
+        cfg.fut_len * cfg.stride,
+        int(round(cfg.lat_window_s * fps)),
+        int(round(cfg.lon_fut_s * fps)),
+    )
+    return back, ahead
+
+
+def candidate_samples(
+    grid: SceneGrid, cfg: DataConfig, lo: int | None = None, hi: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Targets with a full history and at least ``min_fut_len`` future frames.
 
+    ``t0`` candidates are every ``t0_stride``-th grid frame from the scene's
+    ``scene_frame0 + (hist_len - 1) * stride``.
+
+    Args:
+        lo, hi: only ``t0`` in the absolute grid frames ``[lo, hi)`` (default: the grid's).
+
     Returns:
-        ``(a, g)``: ``[n]`` agent indices and grid frames of ``t0``, sorted by (g, a).
+        ``(a, g)``: ``[n]`` agent indices and grid columns of ``t0``, sorted by (g, a).
     """
     s, h, f = cfg.stride, cfg.hist_len, cfg.fut_len
     n_agents, n_grid = grid.present.shape
-    g = np.arange((h - 1) * s, n_grid, cfg.t0_stride)
+    first_t0 = grid.scene_frame0 + (h - 1) * s
+    lo = max(grid.frame0 if lo is None else lo, first_t0)
+    hi = min(grid.frame0 + n_grid if hi is None else hi, grid.frame0 + n_grid)
+    start = first_t0 + -(-(lo - first_t0) // cfg.t0_stride) * cfg.t0_stride
+    g = np.arange(start, hi, cfg.t0_stride) - grid.frame0
     if len(g) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     hist_idx = g[:, None] - s * np.arange(h - 1, -1, -1)[None, :]
+    if hist_idx.min() < 0:
+        raise ValueError("the grid does not cover the history of its first t0")
     full_hist = grid.present[:, hist_idx].all(-1)  # [A, n_g]
     fut_idx = g[:, None] + s * np.arange(1, f + 1)[None, :]
-    fut_ok = fut_idx < n_grid
+    fut_ok = (fut_idx + grid.frame0 < grid.scene_frame0 + grid.scene_frames) & (fut_idx < n_grid)
     fut_present = grid.present[:, np.minimum(fut_idx, n_grid - 1)] & fut_ok[None]
     ok = full_hist & (fut_present.sum(-1) >= cfg.min_fut_len)
     ai, gi = np.nonzero(ok.T)[::-1]
@@ -314,8 +456,21 @@ def scene_samples(grid: SceneGrid, cfg: DataConfig) -> dict[str, np.ndarray] | N
     a, g = candidate_samples(grid, cfg)
     if len(a) == 0:
         return None
+    return samples_at(grid, a, g, cfg)
+
+
+def samples_at(grid: SceneGrid, a, g, cfg: DataConfig) -> dict[str, np.ndarray]:
+    """The samples of targets ``a`` at grid columns ``g`` (:func:`candidate_samples`).
+
+    Args:
+        a, g: ``[n]`` agent indices and ``t0`` columns, sorted by (g, a).
+
+    Returns:
+        Column arrays with a leading ``[n]`` axis (see ``docs/data.md`` for shapes).
+    """
     s, h, f = cfg.stride, cfg.hist_len, cfg.fut_len
     n_grid = grid.present.shape[1]
+    scene_end = grid.scene_frame0 + grid.scene_frames - grid.frame0  # in this grid's columns
     origin = grid.pos[a, g]
     rotation = np.angle(np.exp(1j * grid.heading[a, g]))
     hist_idx = g[:, None] - s * np.arange(h - 1, -1, -1)[None, :]
@@ -323,31 +478,42 @@ def scene_samples(grid: SceneGrid, cfg: DataConfig) -> dict[str, np.ndarray] | N
     fut_idx = np.minimum(fut_raw, n_grid - 1)
 
     def track(agent, idx, valid_idx):
-        """Agent-frame positions ``[n, (k,) T, 2]`` and masks of ``agent`` at frames ``idx``."""
-        if agent.ndim == 1:
-            ai, ti, o, r = agent[:, None], idx, origin[:, None, :], rotation[:, None]
-            valid = valid_idx
-        else:
-            ai, ti = agent[:, :, None], idx[:, None, :]
-            o, r = origin[:, None, None, :], rotation[:, None, None]
-            valid = valid_idx[:, None, :] & (agent >= 0)[:, :, None]
-        safe = np.maximum(ai, 0)
-        mask = grid.present[safe, ti] & valid
-        local = to_agent(np.where(mask[..., None], grid.pos[safe, ti], 0.0), o, r)
+        """Agent-frame positions ``[n, T, 2]`` and masks of targets at frames ``idx``."""
+        ai, o, r = agent[:, None], origin[:, None, :], rotation[:, None]
+        mask = grid.present[ai, idx] & valid_idx
+        local = to_agent(np.where(mask[..., None], grid.pos[ai, idx], 0.0), o, r)
         return np.where(mask[..., None], local, 0.0).astype(np.float32), mask
 
+    def track_slots(slots, idx, valid_idx):
+        """The same ``[n, k, T, 2]`` for neighbour slots (-1 empty), computed only where a
+        slot is occupied: most are empty, and an empty slot is zeros with a False mask."""
+        si, ki = np.nonzero(slots >= 0)
+        ai, ti = slots[si, ki][:, None], idx[si]
+        mask_m = grid.present[ai, ti] & valid_idx[si]
+        local = to_agent(
+            np.where(mask_m[..., None], grid.pos[ai, ti], 0.0),
+            origin[si][:, None, :],
+            rotation[si][:, None],
+        )
+        out = np.zeros((*slots.shape, idx.shape[1], 2), np.float32)
+        mask = np.zeros((*slots.shape, idx.shape[1]), bool)
+        out[si, ki] = np.where(mask_m[..., None], local, 0.0)
+        mask[si, ki] = mask_m
+        return out, mask
+
+    fut_valid = (fut_raw < scene_end) & (fut_raw < n_grid)
     hist, hist_mask = track(a, hist_idx, np.ones_like(hist_idx, bool))
-    fut, fut_mask = track(a, fut_idx, fut_raw < n_grid)
+    fut, fut_mask = track(a, fut_idx, fut_valid)
     slots = neighbour_slots(grid, a, g, origin, rotation, cfg)
-    nbr_hist, nbr_hist_mask = track(slots, hist_idx, np.ones_like(hist_idx, bool))
-    nbr_fut, nbr_fut_mask = track(slots, fut_idx, fut_raw < n_grid)
+    nbr_hist, nbr_hist_mask = track_slots(slots, hist_idx, np.ones_like(hist_idx, bool))
+    nbr_fut, nbr_fut_mask = track_slots(slots, fut_idx, fut_valid)
     lat, lon = maneuver_labels(grid, a, g, origin, rotation, cfg)
     n = len(a)
     return {
         "dataset": np.full(n, grid.dataset, dtype=object),
         "scene": np.full(n, grid.scene, dtype=object),
         "agent_id": grid.agent_ids[a].astype(np.int64),
-        "t0": (grid.t_start + g * grid.dt).astype(np.float64),
+        "t0": (grid.t_start + (g + grid.frame0 - grid.scene_frame0) * grid.dt).astype(np.float64),
         "origin_x": origin[:, 0].astype(np.float64),
         "origin_y": origin[:, 1].astype(np.float64),
         "rotation": rotation.astype(np.float64),
