@@ -1,0 +1,124 @@
+"""Track tables read in bounded pieces and written scene by scene."""
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from cdstraj_jax.data.schema import (
+    TRACK_SCHEMA,
+    concat_tracks,
+    read_tracks,
+    summarize_tracks,
+    write_tracks,
+)
+from cdstraj_jax.data.track_store import (
+    TrackWriter,
+    scan_tracks,
+    scene_names,
+    summarize_track_file,
+)
+from cdstraj_jax.errors import InputError
+
+BUNDLED = "cdstraj_jax/data/bundled/sumo_highway.parquet"
+
+
+def test_pieces_are_whole_agents_of_one_scene_and_cover_the_table():
+    table = read_tracks(BUNDLED)
+    pieces = list(scan_tracks(BUNDLED, batch_rows=1000))
+    assert len(pieces) > 50
+    assert pa.concat_tables(pieces).equals(table)
+    seen = set()
+    for p in pieces:
+        assert len(pc.unique(p["scene"])) == 1
+        keys = set(zip(p["scene"].to_pylist(), p["agent_id"].to_pylist(), strict=True))
+        assert not keys & seen  # an agent is never split between pieces
+        seen |= keys
+
+
+def test_an_agent_longer_than_a_batch_stays_whole(tracks_builder):
+    build_tracks, straight_agent = tracks_builder
+    table = build_tracks([straight_agent(i, x0=5.0 * i, frames=range(300)) for i in (1, 2)])
+    pieces = list(scan_tracks(table, batch_rows=64))
+    assert [p.num_rows for p in pieces] == [300, 300]
+
+
+def test_errors_name_the_row_of_the_file(tmp_path):
+    table = read_tracks(BUNDLED)
+    x = table["x"].to_numpy().copy()
+    x[40_000] = np.nan
+    bad = table.set_column(table.schema.get_field_index("x"), "x", pa.array(x))
+    path = tmp_path / "bad.parquet"
+    pq.write_table(bad.replace_schema_metadata(TRACK_SCHEMA.metadata), path)
+    with pytest.raises(InputError, match=r"column 'x' row 40000: value nan is not finite"):
+        for _ in scan_tracks(path, batch_rows=1000):
+            pass
+
+
+def test_rows_out_of_order_across_pieces_are_refused(tmp_path, tracks_builder):
+    build_tracks, straight_agent = tracks_builder
+    a = build_tracks([straight_agent(i, x0=5.0 * i, frames=range(50)) for i in (1, 2, 3)])
+    # agent 1 again after agent 3: each piece is sorted, the whole is not
+    swapped = pa.concat_tables([a, a.slice(0, 50)])
+    with pytest.raises(InputError, match="row 150: rows are not sorted"):
+        list(scan_tracks(swapped, batch_rows=60))
+
+
+def test_not_a_track_table_and_empty(tmp_path):
+    pq.write_table(pa.table({"a": [1]}), tmp_path / "x.parquet")
+    with pytest.raises(InputError, match="not a cdstraj track table"):
+        list(scan_tracks(tmp_path / "x.parquet"))
+    (tmp_path / "y.parquet").write_bytes(b"not parquet")
+    with pytest.raises(InputError, match="not a readable Parquet file"):
+        list(scan_tracks(tmp_path / "y.parquet"))
+    with pytest.raises(InputError, match="is a directory"):
+        list(scan_tracks(tmp_path))
+
+
+def test_summary_of_a_file_equals_the_in_memory_summary():
+    table = read_tracks(BUNDLED)
+    streamed = summarize_track_file(BUNDLED)
+    whole = summarize_tracks(table)
+    for k in ("rows", "datasets", "scenes", "agents", "lane_changes", "agents_with_lane_change"):
+        assert streamed[k] == whole[k]
+    assert streamed["agent_types"] == whole["agent_types"]
+    for k, v in whole["duration_s"].items():
+        assert streamed["duration_s"][k] == pytest.approx(v, rel=1e-12)
+    assert scene_names(BUNDLED) == sorted(pc.unique(table["scene"]).to_pylist())
+
+
+@pytest.mark.parametrize("order", [[2, 0, 1], [0, 1, 2]])
+def test_writer_sorts_scenes_added_in_any_order(tmp_path, order):
+    table = read_tracks(BUNDLED)
+    scenes = sorted(pc.unique(table["scene"]).to_pylist())[:3]
+    parts = [table.filter(pc.equal(table["scene"], s)) for s in scenes]
+    with TrackWriter(tmp_path / "t.parquet") as w:
+        for i in order:
+            w.add(parts[i])
+    assert read_tracks(tmp_path / "t.parquet").equals(concat_tracks(parts))
+    assert [p.name for p in tmp_path.iterdir()] == ["t.parquet"]
+
+
+def test_writer_with_interleaved_scene_ranges(tmp_path):
+    table = read_tracks(BUNDLED)
+    s = sorted(pc.unique(table["scene"]).to_pylist())[:3]
+
+    def of(*names):
+        return table.filter(pc.is_in(table["scene"], pa.array(list(names))))
+
+    with TrackWriter(tmp_path / "t.parquet") as w:
+        w.add(of(s[0], s[2]))  # covers the range that the next one falls into
+        w.add(of(s[1]))
+    assert read_tracks(tmp_path / "t.parquet").equals(of(*s))
+
+
+def test_writer_refuses_a_scene_twice_and_leaves_nothing(tmp_path):
+    table = read_tracks(BUNDLED).slice(0, 500)
+    with pytest.raises(InputError, match="comes from two inputs"):
+        with TrackWriter(tmp_path / "t.parquet") as w:
+            w.add(table)
+            w.add(table)
+    assert list(tmp_path.iterdir()) == []
+    write_tracks(table, tmp_path / "ok.parquet")  # the in-memory path is unchanged
+    assert read_tracks(tmp_path / "ok.parquet").equals(table)
