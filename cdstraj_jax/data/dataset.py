@@ -24,6 +24,17 @@ import pyarrow.parquet as pq
 
 from cdstraj_jax.config import DataConfig, to_dict
 from cdstraj_jax.data.chunks import PARALLEL_MIN_ROWS, Windower
+from cdstraj_jax.data.loader import (
+    BUFFER_ROWS,
+    MAX_INTERLEAVE,
+    Prefetch,
+    finish_batch,
+    num_local_batches,
+    reader_batches,
+    reader_blocks,
+    reader_rows,
+    table_arrays,
+)
 from cdstraj_jax.data.sample_stats import SplitStats
 from cdstraj_jax.data.track_store import open_tracks, scene_names
 from cdstraj_jax.data.windows import LAT_CLASSES, LON_CLASSES
@@ -299,6 +310,7 @@ class SampleDataset:
         )
         self.shapes = {k: tuple(v) for k, v in self.manifest["shapes"].items()}
         self._dtypes = {k: d for k, (_, d) in sample_arrays(self.data_config).items()}
+        self._groups: dict[str, list[int]] = {}
 
     def check_compatible(self, cfg: DataConfig) -> None:
         """Raises if the samples were windowed with other lengths/grid than ``cfg`` expects."""
@@ -318,20 +330,19 @@ class SampleDataset:
         if split not in self.manifest["splits"]:
             raise InputError(self.path, f"unknown split '{split}' (have {SPLITS})")
 
+    def _read_error(self, path, e) -> InputError:
+        return InputError(path, f"unreadable shard ({e})")
+
+    def _convert(self, table: pa.Table) -> dict[str, np.ndarray]:
+        return table_arrays(table, self.shapes, self._dtypes, SCALAR_COLUMNS)
+
     def _read_shard(self, name: str) -> dict[str, np.ndarray]:
         path = self.path / name
         try:
             table = pq.read_table(path)
         except (OSError, pa.ArrowInvalid) as e:
-            raise InputError(path, f"unreadable shard ({e})") from None
-        out = {}
-        n = table.num_rows
-        for k in SCALAR_COLUMNS:
-            out[k] = table.column(k).to_numpy(zero_copy_only=False)
-        for k, shape in self.shapes.items():
-            flat = table.column(k).combine_chunks().values.to_numpy(zero_copy_only=False)
-            out[k] = flat.astype(self._dtypes[k], copy=False).reshape(n, *shape)
-        return out
+            raise self._read_error(path, e) from None
+        return self._convert(table)
 
     def load(self, split: str) -> dict[str, np.ndarray]:
         """The whole split as arrays, in stored order."""
@@ -350,9 +361,37 @@ class SampleDataset:
             out[k] = np.zeros((0, *shape), self._dtypes[k])
         return out
 
-    def num_batches(self, split: str, batch_size: int, *, drop_last: bool = False) -> int:
-        n = self.num_samples(split)
-        return n // batch_size if drop_last else -(-n // batch_size)
+    def blocks(self, split: str) -> list[tuple[str, int, int]]:
+        """Every ``(shard, row group, samples)`` of a split in stored order (the footers)."""
+        self._check_split(split)
+        out = []
+        for name in self.manifest["splits"][split]["shards"]:
+            if name not in self._groups:
+                path = self.path / name
+                try:
+                    meta = pq.ParquetFile(path).metadata
+                except (OSError, pa.ArrowInvalid) as e:
+                    raise self._read_error(path, e) from None
+                self._groups[name] = [
+                    meta.row_group(i).num_rows for i in range(meta.num_row_groups)
+                ]
+            out.extend((name, i, n) for i, n in enumerate(self._groups[name]))
+        return out
+
+    def num_batches(
+        self, split: str, batch_size: int, *, drop_last: bool = False, num_readers: int = 1
+    ) -> int:
+        """Batches per epoch of :meth:`batches`, the same for every epoch and reader.
+
+        With several readers it is the count of the reader owning the most samples (the
+        fewest, with ``drop_last``); the others pad.
+        """
+        local = _local_batch(batch_size, num_readers)
+        if num_readers == 1:
+            n = self.num_samples(split)
+            return n // local if drop_last else -(-n // local)
+        rows = reader_rows(self.blocks(split), num_readers)
+        return num_local_batches(rows, local, drop_last)
 
     def batches(
         self,
@@ -365,57 +404,85 @@ class SampleDataset:
         drop_last: bool = False,
         pad: bool = True,
         start_batch: int = 0,
-        buffer_shards: int = 2,
+        num_readers: int = 1,
+        reader_index: int | None = None,
+        prefetch: int = 2,
     ) -> Iterator[dict[str, np.ndarray]]:
-        """Yields batches of one split, streaming over its shards.
+        """Yields batches of one split, streaming over its shards (:mod:`cdstraj_jax.data.loader`).
 
-        The order is a pure function of ``(seed, epoch)``: shards are visited in a permuted
-        order, ``buffer_shards`` at a time, and the samples of the buffer are permuted. Every
-        sample is yielded exactly once per epoch: the last batch is padded to ``batch_size``
-        (``pad``) with ``sample_mask`` False on the padding, or kept short, or dropped only
-        when ``drop_last`` is asked for.
+        The order is a pure function of ``(seed, epoch, num_readers)``. Every sample is
+        yielded exactly once per epoch: the last batch is padded to ``batch_size`` (``pad``)
+        with ``sample_mask`` False on the padding, or kept short, or dropped only when
+        ``drop_last`` is asked for.
 
         Args:
             start_batch: skip this many batches first (exact resume within an epoch).
+            num_readers: readers the shards are dealt to (one per process of a multi-host
+                run); each reader's local batch is ``batch_size // num_readers``.
+            reader_index: yield only this reader's local batches; ``None``: the global
+                batches, every reader's local batch concatenated, reader 0 first.
+            prefetch: batches prepared ahead in a background thread (0: none).
 
         Yields:
             dicts of arrays with a leading ``[batch]`` axis, plus ``sample_mask [batch]``.
         """
         self._check_split(split)
-        shards = list(self.manifest["splits"][split]["shards"])
-        rng = np.random.default_rng([seed, epoch])
-        if shuffle:
-            shards = [shards[i] for i in rng.permutation(len(shards))]
-        carry = None
-        index = 0
-        for i in range(0, len(shards), buffer_shards):
-            parts = [self._read_shard(s) for s in shards[i : i + buffer_shards]]
-            if carry is not None:
-                parts.insert(0, carry)
-            buf = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            n = len(buf["agent_id"])
-            order = rng.permutation(n) if shuffle else np.arange(n)
-            full = n // batch_size
-            for b in range(full):
+        local = _local_batch(batch_size, num_readers)
+        if reader_index is not None and not 0 <= reader_index < num_readers:
+            raise InputError(None, f"reader_index {reader_index} is not in [0, {num_readers})")
+        blocks = self.blocks(split)
+        total = self.num_batches(split, batch_size, drop_last=drop_last, num_readers=num_readers)
+        work = reader_blocks(
+            blocks, seed=seed, epoch=epoch, shuffle=shuffle, num_readers=num_readers
+        )
+        readers = range(num_readers) if reader_index is None else [reader_index]
+        width = 1
+        if shuffle and blocks:
+            per_block = max(min(b[2] for b in blocks[: max(len(blocks) - 1, 1)]), 1)
+            width = int(np.clip(BUFFER_ROWS // per_block, 2, MAX_INTERLEAVE))
+
+        def one_reader(r):
+            """Reader ``r``'s batches, padded; padding repeats the reader's first sample (or
+            the split's, for a reader that owns none), so a reader pads alike wherever it
+            runs."""
+            rng = np.random.default_rng([seed, epoch, r]) if shuffle else None
+            it = reader_batches(
+                [(self.path / s, groups) for s, groups in work[r]],
+                local,
+                convert=self._convert,
+                read_error=self._read_error,
+                rng=rng,
+                interleave=width,
+            )
+            template = None
+            for _ in range(total):
+                batch = next(it, None)
+                if template is None:
+                    if batch is not None and len(batch["agent_id"]):
+                        template = {k: v[:1] for k, v in batch.items()}
+                    else:
+                        first = pq.ParquetFile(self.path / blocks[0][0]).read_row_group(0)
+                        template = {k: v[:1] for k, v in self._convert(first).items()}
+                yield finish_batch(batch, local, pad or num_readers > 1, template)
+
+        def generate():
+            streams = [one_reader(r) for r in readers]
+            for index in range(total):
+                parts = [next(s) for s in streams]
                 if index >= start_batch:
-                    sel = order[b * batch_size : (b + 1) * batch_size]
-                    batch = {k: v[sel] for k, v in buf.items()}
-                    batch["sample_mask"] = np.ones(batch_size, bool)
-                    yield batch
-                index += 1
-            rest = order[full * batch_size :]
-            carry = {k: v[rest] for k, v in buf.items()} if len(rest) else None
-        if carry is not None and not drop_last:
-            if index >= start_batch:
-                m = len(carry["agent_id"])
-                batch = carry
-                mask = np.ones(m, bool)
-                if pad:
-                    idx = np.r_[np.arange(m), np.zeros(batch_size - m, np.int64)]
-                    batch = {k: v[idx] for k, v in carry.items()}
-                    mask = np.arange(batch_size) < m
-                batch["sample_mask"] = mask
-                yield batch
+                    yield {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+        return Prefetch(generate(), prefetch) if prefetch > 0 else generate()
+
+
+def _local_batch(batch_size: int, num_readers: int) -> int:
+    if batch_size < 1:
+        raise InputError(None, f"batch size {batch_size} is not >= 1")
+    if num_readers < 1 or batch_size % num_readers:
+        raise InputError(
+            None, f"batch size {batch_size} does not divide among {num_readers} readers"
+        )
+    return batch_size // num_readers
 
 
 def summarize_samples(path: str | os.PathLike) -> dict:
