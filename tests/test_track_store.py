@@ -115,10 +115,18 @@ def test_writer_with_interleaved_scene_ranges(tmp_path):
 
 def test_writer_refuses_a_scene_twice_and_leaves_nothing(tmp_path):
     table = read_tracks(BUNDLED).slice(0, 500)
-    with pytest.raises(InputError, match="comes from two inputs"):
+    with pytest.raises(InputError, match="also comes from an earlier input"):
         with TrackWriter(tmp_path / "t.parquet") as w:
             w.add(table)
             w.add(table)
     assert list(tmp_path.iterdir()) == []
     write_tracks(table, tmp_path / "ok.parquet")  # the in-memory path is unchanged
     assert read_tracks(tmp_path / "ok.parquet").equals(table)
+
+
+def test_an_unusable_out_fails_before_anything_is_read(tmp_path):
+    with pytest.raises(InputError, match="is a directory"):
+        TrackWriter(tmp_path)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="cannot write here"):
+        TrackWriter(tmp_path / "file" / "t.parquet")  # a file where a directory must be

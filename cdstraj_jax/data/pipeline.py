@@ -9,9 +9,11 @@ import os
 from cdstraj_jax.config import DataConfig
 from cdstraj_jax.data import formats
 from cdstraj_jax.data.dataset import summarize_samples, write_samples
-from cdstraj_jax.data.schema import summarize_tracks, write_tracks
-from cdstraj_jax.data.track_store import summarize_track_file
+from cdstraj_jax.data.schema import merge_track_summaries, partial_track_summary
+from cdstraj_jax.data.track_store import TrackWriter, summarize_track_file
 from cdstraj_jax.errors import InputError
+
+DUPLICATES_KEY = b"cdstraj.duplicates_dropped"  # the NGSIM reader's count of dropped rows
 
 
 def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
@@ -26,6 +28,9 @@ def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
 
     Returns:
         The summary of the written table (:func:`summarize_tracks`).
+
+    The inputs are read one group at a time (:func:`formats.input_groups`: a file, a
+    recording) and written scene by scene (:class:`TrackWriter`), so memory holds one group.
     """
     options = {k: v for k, v in options.items() if v is not None}
     if fmt in formats.FORMATS:
@@ -39,9 +44,20 @@ def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
     for p in inputs:
         if not os.path.exists(p):
             raise InputError(p, "no such file or directory")
-    table = formats.read(fmt, inputs, **options)
-    write_tracks(table, out)
-    return summarize_tracks(table)
+    groups = formats.input_groups(fmt, inputs)
+    dropped = 0
+    summaries = []
+    with TrackWriter(out) as writer:
+        for group in groups:
+            table = formats.read(fmt, group, **options)
+            meta = table.schema.metadata or {}
+            dropped += int(meta.get(DUPLICATES_KEY, b"0"))
+            writer.add(table, source=group[0])
+            summaries.append(partial_track_summary(table))
+            del table
+        if dropped or fmt == "ngsim":
+            writer.metadata[DUPLICATES_KEY] = str(dropped).encode()
+    return merge_track_summaries(summaries)
 
 
 def make_windows(

@@ -165,22 +165,38 @@ class TrackWriter:
     def __init__(self, path: str | os.PathLike, *, metadata: dict | None = None):
         self.path = Path(path)
         self.metadata = dict(TRACK_SCHEMA.metadata) | dict(metadata or {})
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        if self.path.is_dir():
+            raise InputError(self.path, "is a directory; --out names the track table file")
+        # Made before any reading, so an unusable --out fails at once.
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        except OSError as e:
+            raise InputError(self.path, f"cannot write here ({e.strerror or e})") from None
         self._parts: list[tuple[str, str, Path]] = []  # (first scene, last scene, file)
         self._scenes: dict[str, int] = {}
+        self._sources: list[str] = []
         self.rows = 0
 
-    def add(self, table: pa.Table) -> None:
-        """Adds a validated table holding whole scenes that no earlier table held."""
+    def add(self, table: pa.Table, *, source=None) -> None:
+        """Adds a validated table holding whole scenes that no earlier table held.
+
+        Args:
+            source: the input the table was read from, named when a scene repeats.
+        """
         if table.num_rows == 0:
             return
-        validate_tracks(table, source=self.path)
+        validate_tracks(table, source=source or self.path)
         scenes = pc.unique(table.column("scene")).to_pylist()
         for s in scenes:
             if s in self._scenes:
-                raise InputError(self.path, f"scene '{s}' comes from two inputs (rename one)")
+                raise InputError(
+                    source or self.path,
+                    f"scene '{s}' also comes from {self._sources[self._scenes[s]]} (rename "
+                    "one of the files)",
+                )
             self._scenes[s] = len(self._parts)
+        self._sources.append(os.fspath(source) if source is not None else "an earlier input")
         part = self._dir / f"part-{len(self._parts):06d}.parquet"
         pq.write_table(table, part, row_group_size=ROW_GROUP_ROWS)
         first = table.column("scene")[0].as_py()

@@ -8,6 +8,7 @@ table with :data:`cdstraj_jax.data.schema.TRACK_SCHEMA` (metres, seconds), and r
 from __future__ import annotations
 
 import importlib
+import os
 
 import pyarrow as pa
 
@@ -22,3 +23,39 @@ def read(fmt: str, paths, **options) -> pa.Table:
         raise InputError(None, f"unknown format '{fmt}' (known: {', '.join(FORMATS)})")
     module = importlib.import_module(f"cdstraj_jax.data.formats.{fmt}")
     return module.read([str(p) for p in paths], **options)
+
+
+COMMONROAD_GROUP = 64
+"""CommonRoad files read together (in parallel) as one group."""
+
+
+def input_groups(fmt: str, paths) -> list[list[str]]:
+    """The inputs as groups that read independently, in order: one NGSIM, SUMO or tracks
+    file, one highD recording, or up to :data:`COMMONROAD_GROUP` CommonRoad files.
+
+    ``cdstraj convert`` reads one group at a time, so its memory holds one group's tracks.
+    """
+    if fmt not in FORMATS:
+        raise InputError(None, f"unknown format '{fmt}' (known: {', '.join(FORMATS)})")
+    paths = [os.fspath(p) for p in paths]
+    if fmt == "highd":
+        from cdstraj_jax.data.formats.highd import recording_files
+
+        seen: dict[str, None] = {}
+        for p in paths:
+            for files in recording_files(p):
+                seen.setdefault(os.path.abspath(files["tracks"]), None)
+        return [[p] for p in seen]
+    if fmt == "commonroad":
+        files = []
+        for p in paths:
+            if os.path.isdir(p):
+                files.extend(
+                    sorted(os.path.join(p, f) for f in os.listdir(p) if f.endswith(".xml"))
+                )
+            else:
+                files.append(p)
+        if not files:
+            return [paths]  # let the reader word the error
+        return [files[i : i + COMMONROAD_GROUP] for i in range(0, len(files), COMMONROAD_GROUP)]
+    return [[p] for p in paths]
