@@ -1,0 +1,203 @@
+"""Scaling of convert, windows and inspect: wall time and peak memory against the data's size.
+
+Runs the ``cdstraj`` commands as a user would, each in its own process, and samples the
+resident memory of that process and all its children (the windowing workers) every 50 ms;
+the peak is the largest sum seen. One JSON line per (input, command), then a Markdown table;
+``--figure`` draws time and peak memory against rows on log-log axes.
+
+Usage:
+    python benchmarks/scale_data.py --out out/scale           # builds the inputs (SUMO)
+    python benchmarks/scale.py --data out/scale --work out/scale-bench \\
+        --figure docs/figures/scaling.png
+
+``--data`` is the directory that ``benchmarks/scale_data.py`` fills: each input set is a
+subdirectory holding ``fcd/`` (SUMO FCD XML), ``ngsim/`` (NGSIM text) and ``tracks.parquet``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def tree_rss(pid: int) -> int:
+    """Resident bytes of ``pid`` and every descendant (from /proc)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            ppid, pages = int(fields[1]), int(fields[21])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+        rss[int(entry)] = pages * os.sysconf("SC_PAGE_SIZE")
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0)
+        todo.extend(children.get(p, []))
+    return total
+
+
+def measure(cmd: list[str], *, env=None) -> dict:
+    """Runs ``cmd``; its wall seconds, CPU seconds, peak tree RSS (bytes) and exit status."""
+    t0 = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    peak = 0
+    done = threading.Event()
+
+    def sample():
+        nonlocal peak
+        while not done.is_set():
+            peak = max(peak, tree_rss(proc.pid))
+            time.sleep(0.05)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    out, err = proc.communicate()
+    done.set()
+    sampler.join()
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    return {
+        "cmd": " ".join(Path(c).name if i == 0 else c for i, c in enumerate(cmd)),
+        "status": proc.returncode,
+        "wall_s": round(wall, 2),
+        "cpu_s": round(cpu, 2),
+        "peak_rss_mb": round(peak / 2**20, 1),
+        "stderr_tail": err.decode(errors="replace").strip().splitlines()[-1:] if err else [],
+        "stdout": out.decode(errors="replace"),
+    }
+
+
+def cdstraj(*args) -> list[str]:
+    return [sys.executable, "-m", "cdstraj_jax.cli", *map(str, args)]
+
+
+def run_set(name: str, src: Path, work: Path, commands: list[str]) -> list[dict]:
+    """Every measured command on one input set."""
+    work.mkdir(parents=True, exist_ok=True)
+    results = []
+    fcd = sorted((src / "fcd").rglob("*.xml")) if (src / "fcd").is_dir() else []
+    fcd = [f for f in fcd if not f.name.startswith(("net.", "routes."))]
+    ngsim = sorted((src / "ngsim").glob("*.txt")) if (src / "ngsim").is_dir() else []
+    plan = []
+    if "convert-sumo" in commands and fcd:
+        plan.append(
+            ("convert-sumo", cdstraj("convert", "sumo", *fcd, "--out", work / "sumo.parquet"))
+        )
+    if "convert-ngsim" in commands and ngsim:
+        plan.append(
+            ("convert-ngsim", cdstraj("convert", "ngsim", *ngsim, "--out", work / "ngsim.parquet"))
+        )
+    tracks = src / "tracks.parquet"
+    if "inspect-tracks" in commands:
+        plan.append(("inspect-tracks", cdstraj("inspect", tracks)))
+    if "windows" in commands:
+        shutil.rmtree(work / "samples", ignore_errors=True)
+        plan.append(("windows", cdstraj("windows", tracks, "--out", work / "samples")))
+    if "inspect-samples" in commands:
+        plan.append(("inspect-samples", cdstraj("inspect", work / "samples")))
+    for command, cmd in plan:
+        r = measure(cmd)
+        r.update(set=name, command=command)
+        r.update(size_of(name, src, work, command))
+        r.pop("stdout")
+        results.append(r)
+        print(json.dumps(r), flush=True)
+    return results
+
+
+def size_of(name, src, work, command) -> dict:
+    import pyarrow.parquet as pq
+
+    meta = json.loads((src / "meta.json").read_text()) if (src / "meta.json").exists() else {}
+    out = {"rows": pq.ParquetFile(src / "tracks.parquet").metadata.num_rows, **meta}
+    manifest = work / "samples" / "manifest.json"
+    if command.startswith(("windows", "inspect-samples")) and manifest.exists():
+        m = json.loads(manifest.read_text())
+        out["windows"] = sum(s["samples"] for s in m["splits"].values())
+    return out
+
+
+def table(results: list[dict]) -> str:
+    lines = [
+        "| input | rows | command | wall (s) | peak RSS (MB) | windows |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['set']} | {r['rows']:,} | `{r['command']}` | {r['wall_s']:.1f} | "
+            f"{r['peak_rss_mb']:.0f} | {r.get('windows', '') and format(r['windows'], ',')} |"
+        )
+    return "\n".join(lines)
+
+
+def figure(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for command in dict.fromkeys(r["command"] for r in results):
+        rs = sorted((r for r in results if r["command"] == command), key=lambda r: r["rows"])
+        x = [r["rows"] for r in rs]
+        axes[0].plot(x, [r["wall_s"] for r in rs], "o-", label=command)
+        axes[1].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=command)
+    axes[0].set_ylabel("wall time (s)")
+    axes[1].set_ylabel("peak resident memory, process tree (MB)")
+    axes[1].axhline(2048, color="grey", ls="--", lw=1, label="2 GB bound")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("track-table rows")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle("convert / windows / inspect on the simulated NGSIM-size freeway (2 cores)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="out/scale", help="input sets (benchmarks/scale_data.py)")
+    p.add_argument("--work", default="out/scale-bench", help="outputs of the measured commands")
+    p.add_argument("--sets", nargs="*", help="subdirectories of --data (default: all)")
+    p.add_argument(
+        "--commands",
+        nargs="*",
+        default=["convert-sumo", "convert-ngsim", "inspect-tracks", "windows", "inspect-samples"],
+    )
+    p.add_argument("--figure", help="write the log-log figure here")
+    p.add_argument("--results", help="also write the JSON lines here")
+    args = p.parse_args()
+    data = Path(args.data)
+    sets = args.sets or sorted(d.name for d in data.iterdir() if (d / "tracks.parquet").exists())
+    results = []
+    for name in sets:
+        results += run_set(name, data / name, Path(args.work) / name, args.commands)
+        if args.results:
+            Path(args.results).write_text("".join(json.dumps(r) + "\n" for r in results))
+    print(table(results))
+    if args.figure:
+        figure(results, Path(args.figure))
+
+
+if __name__ == "__main__":
+    main()
