@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from concurrent.futures.process import BrokenProcessPool
 
 from cdstraj_jax.errors import InputError, TrainingDiverged
 
@@ -353,6 +354,17 @@ def main(argv=None) -> int:
     except FileExistsError as e:
         print(f"cdstraj {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk, a permission: nothing is half-written (io.atomic_*)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"cdstraj {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except BrokenProcessPool:
+        print(
+            f"cdstraj {args.command}: error: a worker process died (out of memory?); "
+            "nothing was written",
+            file=sys.stderr,
+        )
+        return 1
     except TrainingDiverged as e:
         print(f"cdstraj {args.command}: error: {e}", file=sys.stderr)
         return 1
