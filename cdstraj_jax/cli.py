@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from concurrent.futures.process import BrokenProcessPool
 
 from cdstraj_jax.errors import InputError, TrainingDiverged
@@ -343,11 +345,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(SystemExit):
+    """SIGTERM, raised where the process is so that every temporary output is removed."""
+
+
+def _terminate(signum, frame):
+    raise Terminated(128 + signum)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # A terminated command cleans up as an interrupted one does (`train` checkpoints first:
+    # it installs its own handler while it trains).
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         args.func(args)
+    except KeyboardInterrupt:
+        print(f"cdstraj {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Terminated as e:
+        print(f"cdstraj {args.command}: terminated", file=sys.stderr)
+        return e.code
     except InputError as e:
         print(f"cdstraj {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -368,6 +388,9 @@ def main(argv=None) -> int:
     except TrainingDiverged as e:
         print(f"cdstraj {args.command}: error: {e}", file=sys.stderr)
         return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

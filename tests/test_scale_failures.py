@@ -92,3 +92,50 @@ def test_a_truncated_file_in_the_middle_of_the_set_writes_no_table(tmp_path, cap
     ok = [str(files[0]), str(files[2])]
     assert cli.main(["convert", "ngsim", *ok, "--out", str(tmp_path / "t.parquet")]) == 0
     assert read_tracks(tmp_path / "t.parquet").num_rows == 2 * 6 * 60
+
+
+def test_sigterm_during_windows_leaves_nothing(tmp_path):
+    """SIGTERM mid-way through a windowing on the worker pool: exit 143, no output."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pyarrow.compute as pc
+
+    table = read_tracks(BUNDLED)
+    copies = []
+    for i in range(4):  # 238k rows: the worker-pool path
+        scene = pc.binary_join_element_wise(table["scene"], pa.scalar(f"_copy{i}"), "")
+        copies.append(table.set_column(table.schema.get_field_index("scene"), "scene", scene))
+    (tmp_path / "in").mkdir()
+    path = tmp_path / "in" / "tracks.parquet"
+    pq.write_table(
+        pa.concat_tables(copies)
+        .sort_by([("scene", "ascending"), ("agent_id", "ascending"), ("frame", "ascending")])
+        .replace_schema_metadata(TRACK_SCHEMA.metadata),
+        path,
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cdstraj_jax.cli",
+            "windows",
+            str(path),
+            "--out",
+            str(tmp_path / "s"),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 60
+    while time.time() < deadline and not any(p.name.startswith(".s.") for p in tmp_path.iterdir()):
+        time.sleep(0.05)  # wait until the windowing has begun
+    time.sleep(1.0)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "cdstraj windows: terminated"
+    assert leftovers(tmp_path) == []
