@@ -18,6 +18,21 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux shows it (setting it to read
+    it would race with threads creating files)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(dest: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
     """Yields a temporary path beside ``dest``; renames it to ``dest`` on success.
@@ -35,6 +50,8 @@ def atomic_path(dest: str | os.PathLike, *, overwrite: bool = True) -> Iterator[
     tmp = Path(tmp)
     try:
         yield tmp
+        # mkstemp makes it 0600: the output gets what open() would give it under the umask.
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, dest)
     finally:
         if tmp.exists():
@@ -56,6 +73,7 @@ def atomic_dir(dest: str | os.PathLike, *, overwrite: bool = False) -> Iterator[
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
     try:
         yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
         if dest.exists():
             old = dest.with_name(f".{dest.name}.old")
             os.replace(dest, old)

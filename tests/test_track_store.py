@@ -130,3 +130,23 @@ def test_an_unusable_out_fails_before_anything_is_read(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="cannot write here"):
         TrackWriter(tmp_path / "file" / "t.parquet")  # a file where a directory must be
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_outputs_honour_the_umask(tmp_path, umask):
+    import os
+
+    from cdstraj_jax.config import DataConfig
+    from cdstraj_jax.data.dataset import write_samples
+
+    old = os.umask(umask)
+    try:
+        table = read_tracks(BUNDLED).slice(0, 6732)  # one scene
+        write_tracks(table, tmp_path / "t.parquet")
+        write_samples(tmp_path / "t.parquet", tmp_path / "s", DataConfig(split_fractions=(1, 0, 0)))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "t.parquet").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert (tmp_path / "s").stat().st_mode & 0o777 == 0o777 & ~umask
+    for f in (tmp_path / "s").iterdir():
+        assert f.stat().st_mode & 0o777 == 0o666 & ~umask, f.name
