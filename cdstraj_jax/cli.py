@@ -71,6 +71,12 @@ def _load_config(args):
 
 
 def cmd_train(args):
+    distributed = (args.coordinator, args.num_processes, args.process_id)
+    if args.distributed or any(v is not None for v in distributed):
+        # before anything else touches JAX
+        from cdstraj_jax.training.distributed import initialize
+
+        initialize(*distributed)
     from cdstraj_jax.data.pipeline import format_summary
     from cdstraj_jax.training.loop import train
 
@@ -271,6 +277,22 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    dist = t.add_argument_group(
+        "several processes (hosts)",
+        "run the same command in every process, with one shared --workdir; any of these "
+        "joins the run with jax.distributed.initialize (CPU collectives: gloo)",
+    )
+    dist.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run described by the cluster environment (Slurm, "
+        "Open MPI, a Cloud TPU pod, JAX_COORDINATOR_ADDRESS)",
+    )
+    dist.add_argument(
+        "--coordinator", metavar="HOST:PORT", help="process 0's address, e.g. 127.0.0.1:12355"
+    )
+    dist.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    dist.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 to N-1")
     t.set_defaults(func=cmd_train)
 
     def add_run_args(q, *, data_required=True, workdir=True):

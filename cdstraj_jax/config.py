@@ -260,6 +260,13 @@ class TrainConfig:
             validate, keep as best and evaluate the average instead of the raw parameters, as
             diffusion models are evaluated (score_sde, DDPM: 0.9999 over ~10⁶ steps).
             ``None``: no average.
+        data_readers: the readers each epoch's training data (the shards' row groups) is
+            dealt to (``SampleDataset.batches(num_readers=...)``): every step's global batch is the
+            rows of reader 0, then reader 1, …, ``batch_size / data_readers`` each, and process
+            ``p`` of a multi-process run reads reader ``p``'s only. ``None``: one per process
+            (``jax.process_count()``; 1 in a one-process run, the batches as before this key).
+            A one-process run with ``data_readers=P`` visits the global batches of a
+            ``P``-process run; a multi-process run takes only ``None`` or its process count.
     """
 
     data_dir: str | None = None
@@ -294,6 +301,7 @@ class TrainConfig:
     init_from: str | None = None
     init_from_checkpoint: str | None = None
     ema_decay: float | None = None
+    data_readers: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,6 +6,13 @@ validation metric, lower is better). Each checkpoint holds a PyTree of arrays (`
 JSON dict (``meta``: the data position, the config hash, parameter shapes). Orbax writes every
 checkpoint to a temporary directory and renames it when complete, so an interrupted save never
 replaces a good checkpoint.
+
+In a multi-process run (:mod:`cdstraj_jax.training.distributed`) every process opens the same
+directory (a file system they all see) and makes every call, in the same order with the same
+step and state: orbax writes each array's shards once, from the processes that hold them, and
+the JSON metadata from process 0 alone (so its ``train_s`` is process 0's wall time), and it
+synchronises the processes around every save and deletion. Every decision here (skip a second
+save of a step, keep a new best) reads the stored metadata, which every process reads alike.
 """
 
 from __future__ import annotations

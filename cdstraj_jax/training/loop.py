@@ -10,6 +10,12 @@ epoch ``e`` is ``SampleDataset.batches(seed=train.seed, epoch=e)``, the key of s
 drawn from ``default_rng([seed, e, b])``. So a run that is interrupted and resumed from a
 checkpoint (which stores the step and the position in the data) ends with exactly the
 parameters of an uninterrupted run.
+
+Several processes (hosts, :mod:`cdstraj_jax.training.distributed`) train as one: the mesh spans
+every process's devices, process ``p`` reads only reader ``p``'s part of each global batch
+(``SampleDataset.batches(num_readers=P, reader_index=p)``) and feeds its own devices with it,
+and a ``P``-process run visits the same global batches, and ends with the same parameters, as
+a one-process run with ``train.data_readers=P``.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.evaluation.evaluate import evaluate_params
 from cdstraj_jax.io import write_json
 from cdstraj_jax.models import cdstraj as model
-from cdstraj_jax.training import losses
+from cdstraj_jax.training import distributed, losses
 from cdstraj_jax.training.checkpoint import CHECKPOINT_KINDS, Checkpointer
 
 STAGES = ("mse", "nll")
@@ -144,8 +150,9 @@ def make_loss_fn(cfg: Config, stage: str):
 
 
 def make_mesh(devices=None) -> Mesh:
-    """A 1-D data-parallel mesh (axis ``data``) over ``devices`` (default: all)."""
-    return Mesh(np.asarray(jax.devices() if devices is None else devices), ("data",))
+    """A 1-D data-parallel mesh (axis ``data``) over ``devices`` (default: every process's,
+    :func:`~cdstraj_jax.training.distributed.global_devices`)."""
+    return Mesh(np.asarray(distributed.global_devices() if devices is None else devices), ("data",))
 
 
 def make_train_step(
@@ -297,16 +304,43 @@ def init_from_run(
     )
 
 
-def train_batch(ds: SampleDataset, cfg: Config, epoch: int, start_batch: int = 0):
-    """The batches of one training epoch (with the deterministic mirror augmentation)."""
+def train_batch(
+    ds: SampleDataset,
+    cfg: Config,
+    epoch: int,
+    start_batch: int = 0,
+    *,
+    num_readers: int = 1,
+    reader_index: int | None = None,
+):
+    """The batches of one training epoch (with the deterministic mirror augmentation).
+
+    Args:
+        num_readers: the readers the epoch's shards are dealt to (``SampleDataset.batches``).
+        reader_index: ``None``: the global batches (every reader's rows, reader 0 first);
+            ``p``: only reader ``p``'s rows of each, as process ``p`` of a multi-process run
+            feeds them. A sample is mirrored or not by its row in the global batch, so the
+            readers together augment as the global batch is augmented.
+    """
     tc = cfg.train
+    offset = 0 if reader_index is None else reader_index * (tc.batch_size // num_readers)
     for b, batch in enumerate(
-        ds.batches("train", tc.batch_size, seed=tc.seed, epoch=epoch, start_batch=start_batch),
+        ds.batches(
+            "train",
+            tc.batch_size,
+            seed=tc.seed,
+            epoch=epoch,
+            start_batch=start_batch,
+            num_readers=num_readers,
+            reader_index=reader_index,
+        ),
         start=start_batch,
     ):
         if tc.mirror_prob > 0:
             rng = np.random.default_rng([tc.seed, epoch, b])
-            flip = rng.random(len(batch["agent_id"])) < tc.mirror_prob
+            # This reader's rows of the global batch's draws (all of them for reader None).
+            draws = rng.random(offset + len(batch["agent_id"]))[offset:]
+            flip = draws < tc.mirror_prob
             mirrored = mirror_batch(
                 batch, grid_lon_cells=cfg.data.grid_lon_cells, grid_lanes=cfg.data.grid_lanes
             )
@@ -320,6 +354,10 @@ def train_batch(ds: SampleDataset, cfg: Config, epoch: int, start_batch: int = 0
 
 
 def _device_batch(batch: dict, mesh: Mesh | None):
+    """The step's input arrays: ``batch`` as numpy without a mesh; with one, the global batch
+    split over its ``data`` axis, of which ``batch`` holds this process's rows (all of them in
+    a one-process run): ``jax.make_array_from_process_local_data``, so that each process puts
+    only its own devices' rows."""
     keys = model.TRAIN_KEYS + model.LOSS_KEYS
     missing = [k for k in keys if k not in batch]
     if missing:
@@ -328,7 +366,13 @@ def _device_batch(batch: dict, mesh: Mesh | None):
     if mesh is None:
         return arrays
     sharding = NamedSharding(mesh, P("data"))
-    return jax.device_put(arrays, sharding)
+    local = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+    return {
+        k: jax.make_array_from_process_local_data(
+            sharding, v, (len(v) * mesh.devices.size // local, *v.shape[1:])
+        )
+        for k, v in arrays.items()
+    }
 
 
 class _Interrupt:
@@ -387,8 +431,9 @@ def has_checkpoint(workdir: str | Path) -> bool:
     return last.is_dir() and any(last.iterdir())
 
 
-def prepare_workdir(workdir: Path, cfg: Config, *, resume: bool) -> None:
-    """Checks ``workdir`` against ``cfg`` before any work; writes ``config.json``.
+def prepare_workdir(workdir: Path, cfg: Config, *, resume: bool, write_config: bool = True) -> None:
+    """Checks ``workdir`` against ``cfg`` before any work; writes ``config.json`` (unless
+    ``write_config`` is false: the processes of a multi-process run other than process 0).
 
     Raises:
         InputError: the workdir was made with another config, or holds checkpoints and
@@ -413,7 +458,45 @@ def prepare_workdir(workdir: Path, cfg: Config, *, resume: bool) -> None:
     if resume and not has_ckpt:
         raise InputError(workdir, "--resume: no checkpoint to resume from")
     workdir.mkdir(parents=True, exist_ok=True)
-    write_json(cfg_path, to_dict(cfg))
+    if write_config:
+        write_json(cfg_path, to_dict(cfg))
+
+
+class _NoLog:
+    """The metrics log of the processes other than process 0 of a multi-process run."""
+
+    def write(self, record: dict):
+        pass
+
+    def close(self):
+        pass
+
+
+def data_readers(cfg: Config) -> int:
+    """The readers the training batches are read by: ``train.data_readers``, or one per
+    process where it is None.
+
+    Raises:
+        InputError: fewer than one, ``train.batch_size`` does not divide by it, or a
+            multi-process run asks for another count than its process count (process ``p``
+            reads reader ``p``'s rows).
+    """
+    tc = cfg.train
+    processes = jax.process_count()
+    readers = processes if tc.data_readers is None else tc.data_readers
+    if readers < 1:
+        raise InputError(None, f"train.data_readers: value {readers} (at least 1, or null)")
+    if tc.batch_size % readers:
+        raise InputError(
+            None, f"train.batch_size {tc.batch_size} is not divisible by {readers} data readers"
+        )
+    if processes > 1 and readers != processes:
+        raise InputError(
+            None,
+            f"train.data_readers: value {readers} in a run of {processes} processes "
+            "(each process reads one reader's rows; use null)",
+        )
+    return readers
 
 
 def train(
@@ -430,6 +513,14 @@ def train(
     Args:
         stop_after_steps: stop (as an interrupt would: checkpoint, clean exit) once this many
             steps have been taken in total — for tests and for splitting a run.
+
+    In a multi-process run (:func:`cdstraj_jax.training.distributed.initialize` first) every
+    process calls this with the same arguments and one shared ``workdir`` (a file system that
+    every process sees: orbax writes each checkpoint's arrays once, from the processes that
+    hold them, and process 0 its metadata); process 0 alone writes ``config.json``, the
+    metrics, TensorBoard and the progress bar. Each process validates on its own with its copy
+    of the (replicated) parameters, so every process takes the same checkpoint and stopping
+    decisions.
 
     Returns:
         A summary: ``status`` (``"done"``, ``"early_stopped"`` or ``"interrupted"``),
@@ -469,24 +560,44 @@ def train(
             "split 'val' has no samples to pick the best checkpoint "
             "(train.checkpoint_selection 'last' trains without one)",
         )
-    devices = tuple(jax.devices())
+    devices = distributed.global_devices()
     if len(devices) > 1 and tc.batch_size % len(devices):
         raise InputError(
             None, f"train.batch_size {tc.batch_size} is not divisible by {len(devices)} devices"
         )
-    steps_per_epoch = ds.num_batches("train", tc.batch_size)
+    readers = data_readers(cfg)
+    multiprocess = jax.process_count() > 1
+    reader_index = jax.process_index() if multiprocess else None
+    primary = distributed.is_primary()
+    # One reader's run calls train_batch as it did before readers existed.
+    reading = {} if readers == 1 else {"num_readers": readers, "reader_index": reader_index}
+    steps_per_epoch = ds.num_batches("train", tc.batch_size, num_readers=readers)
     epochs = tc.mse_epochs + tc.nll_epochs
     total_steps = epochs * steps_per_epoch
     optimizer, mesh, steps = compiled_steps(cfg, total_steps, devices)
     state = init_state(cfg, optimizer)  # the structure to restore into, too
     if tc.init_from is not None and not resume:
         state = init_from_run(state, optimizer, tc.init_from, tc.init_from_checkpoint)
-    prepare_workdir(workdir, cfg, resume=resume)
+    prepare_workdir(workdir, cfg, resume=resume, write_config=primary)
+    # Every process has checked the workdir before any makes its checkpoint directories.
+    distributed.barrier("cdstraj:prepare_workdir")
     ckpt = Checkpointer(workdir, max_to_keep=tc.keep_checkpoints)
     epoch, start_batch, stale = 0, 0, 0  # stale: validations since the last new best
     stage_best = math.inf  # the best validation so far in the current stage
     prior_s = 0.0  # wall time of earlier sessions, up to the checkpoint resumed from
+    # A fresh and a restored state must reach the jitted step with the same (committed)
+    # sharding, or the first step after a resume compiles again; the restore reads into the
+    # target's sharding (across processes: every process its devices' copy).
+    replicated = NamedSharding(mesh if mesh is not None else make_mesh(devices[:1]), P())
+    state = distributed.replicate(state, replicated)
     if resume:
+        ckpt_readers = ckpt.read_meta().get("readers")
+        if ckpt_readers is not None and ckpt_readers != readers:
+            raise InputError(
+                workdir,
+                f"--resume: the run read its batches with {ckpt_readers} data reader(s), this "
+                f"one would with {readers} (another batch order; set train.data_readers)",
+            )
         state, meta = ckpt.restore(state)
         epoch, start_batch = int(meta["epoch"]), int(meta["batch"])
         # Early stopping continues where it was, so a resumed run stops where an
@@ -499,13 +610,10 @@ def train(
     base_key = jax.random.key(tc.seed)
     # Step keys are fold_in(base_key, step); validation draws from a stream no step reaches.
     val_key = jax.random.fold_in(base_key, np.uint32(2**32 - 1))
-    # A fresh and a restored state must reach the jitted step with the same (committed)
-    # sharding, or the first step after a resume compiles again.
-    replicated = NamedSharding(mesh if mesh is not None else make_mesh(devices[:1]), P())
-    state = jax.device_put(state, replicated)
-    log = MetricsLog(workdir, tensorboard=tc.tensorboard)
+    state = distributed.replicate(state, replicated)
+    log = MetricsLog(workdir, tensorboard=tc.tensorboard) if primary else _NoLog()
     bar = None
-    if progress:
+    if progress and primary:
         from tqdm import tqdm
 
         bar = tqdm(
@@ -530,6 +638,7 @@ def train(
             "stale": stale,
             "stage_best": stage_best if math.isfinite(stage_best) else None,
             "train_s": train_s(),
+            "readers": readers,
         }
 
     try:
@@ -544,7 +653,7 @@ def train(
                     stage_best = math.inf
                     if tc.early_stopping_per_stage:
                         stale = 0
-                for b, batch in train_batch(ds, cfg, epoch, start_batch):
+                for b, batch in train_batch(ds, cfg, epoch, start_batch, **reading):
                     state, metrics = steps[stage](state, _device_batch(batch, mesh), base_key)
                     step_i += 1
                     loss = float(metrics["loss"])
@@ -578,9 +687,9 @@ def train(
                         bar.update(1)
                     if step_i % tc.checkpoint_every_steps == 0:
                         ckpt.save(step_i, state, meta_at(*position))
-                    if interrupt.flag or (
-                        stop_after_steps is not None and step_i >= stop_after_steps
-                    ):
+                    # Every process stops at the same step, whichever of them had the signal.
+                    stop = distributed.any_process(bool(interrupt.flag))
+                    if stop or (stop_after_steps is not None and step_i >= stop_after_steps):
                         ckpt.save(step_i, state, meta_at(*position))
                         status = "interrupted"
                         break
@@ -592,8 +701,13 @@ def train(
                 validated = validate and n_val > 0
                 metric = None
                 if validated:
+                    # Across processes each validates on its own copy of the parameters
+                    # (the same numbers everywhere, so the same decisions).
+                    eval_params = state.eval_params
+                    if multiprocess:
+                        eval_params = distributed.local_copy(eval_params)
                     val = evaluate_params(
-                        state.eval_params,
+                        eval_params,
                         ds,
                         cfg,
                         "val",
