@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -143,3 +144,37 @@ def test_eval_t0_stride_applies_to_val_and_test_only(tmp_path):
     assert counts["mixed"]["test"] == counts["dense"]["test"] > counts["base"]["test"]
     t0 = SampleDataset(tmp_path / "mixed").load("test")["t0"]
     assert set(np.diff(np.unique(t0)).round(3)) == {0.1}  # every 10 Hz frame
+
+
+def test_shards_of_format_1_read_as_format_2(tmp_path):
+    """Array columns as fixed-size lists (format 1) read as the bytes of format 2 do."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from cdstraj_jax.data.dataset import MANIFEST, SampleDataset, sample_arrays
+
+    cfg = dataclasses.replace(CFG, shard_size=512)  # one row group a shard in both formats
+    write_samples("cdstraj_jax/data/bundled/sumo_highway.parquet", tmp_path / "v2", cfg)
+    v2 = SampleDataset(tmp_path / "v2")
+    shutil.copytree(tmp_path / "v2", tmp_path / "v1")
+    arrays = sample_arrays(v2.data_config)
+    for name in v2.manifest["splits"]["train"]["shards"]:
+        table = pq.read_table(tmp_path / "v1" / name)
+        for k, (shape, dtype) in arrays.items():
+            flat = np.frombuffer(table[k].combine_chunks().buffers()[1], dtype)
+            lists = pa.FixedSizeListArray.from_arrays(pa.array(flat), int(np.prod(shape)))
+            table = table.set_column(table.schema.get_field_index(k), k, lists)
+        pq.write_table(table, tmp_path / "v1" / name)
+    manifest = json.loads((tmp_path / "v1" / MANIFEST).read_text())
+    manifest["version"] = 1
+    (tmp_path / "v1" / MANIFEST).write_text(json.dumps(manifest))
+    assert pa.types.is_fixed_size_list(pq.read_schema(tmp_path / "v1" / name).field("nbr_fut").type)
+    a, b = v2.load("train"), SampleDataset(tmp_path / "v1").load("train")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    first = next(iter(SampleDataset(tmp_path / "v1").batches("train", 8, seed=1)))
+    ref = next(iter(v2.batches("train", 8, seed=1)))
+    for k in ref:
+        np.testing.assert_array_equal(first[k], ref[k], err_msg=k)

@@ -83,14 +83,26 @@ def num_local_batches(rows: list[int], local_batch: int, drop_last: bool) -> int
 
 
 def table_arrays(table: pa.Table, shapes: dict, dtypes: dict, scalars) -> dict[str, np.ndarray]:
-    """A shard table (or part of one) as numpy arrays with their sample shapes."""
+    """A shard table (or part of one) as numpy arrays with their sample shapes.
+
+    Reads both encodings of the array columns: fixed-size binary (format 2) without a copy
+    where the column is one chunk, and fixed-size lists (format 1).
+    """
     out = {}
     n = table.num_rows
     for k in scalars:
         out[k] = table.column(k).to_numpy(zero_copy_only=False)
     for k, shape in shapes.items():
-        flat = table.column(k).combine_chunks().values.to_numpy(zero_copy_only=False)
-        out[k] = flat.astype(dtypes[k], copy=False).reshape(n, *shape)
+        col = table.column(k).combine_chunks()
+        dtype = np.dtype(dtypes[k])
+        if pa.types.is_fixed_size_binary(col.type):
+            width = col.type.byte_width
+            data = col.buffers()[1]
+            flat = np.frombuffer(data, np.uint8, count=n * width, offset=col.offset * width)
+            out[k] = flat.view(dtype.newbyteorder("<")).astype(dtype, copy=False).reshape(n, *shape)
+        else:
+            flat = col.values.to_numpy(zero_copy_only=False)
+            out[k] = flat.astype(dtype, copy=False).reshape(n, *shape)
     return out
 
 
