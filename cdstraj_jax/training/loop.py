@@ -38,6 +38,7 @@ from jax.sharding import PartitionSpec as P
 from cdstraj_jax.config import Config, DataConfig, config_diff, to_dict
 from cdstraj_jax.data.augment import mirror_batch
 from cdstraj_jax.data.dataset import MANIFEST, SampleDataset
+from cdstraj_jax.data.loader import Prefetch
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.evaluation.evaluate import evaluate_params
 from cdstraj_jax.io import write_json
@@ -302,6 +303,10 @@ def init_from_run(
         opt_state=optimizer.init(params),
         ema=_ema_init(state.params.config, params),
     )
+
+
+PREFETCH_BATCHES = 2
+"""Device batches the training feed prepares ahead of the step."""
 
 
 def train_batch(
@@ -641,6 +646,7 @@ def train(
             "readers": readers,
         }
 
+    feed = None
     try:
         with _Interrupt() as interrupt:
             while epoch < epochs:
@@ -653,8 +659,17 @@ def train(
                     stage_best = math.inf
                     if tc.early_stopping_per_stage:
                         stale = 0
-                for b, batch in train_batch(ds, cfg, epoch, start_batch, **reading):
-                    state, metrics = steps[stage](state, _device_batch(batch, mesh), base_key)
+                # Reading, mirroring and the host-to-device copy run in a background thread,
+                # a batch or two ahead of the step.
+                feed = Prefetch(
+                    (
+                        (b, _device_batch(batch, mesh))
+                        for b, batch in train_batch(ds, cfg, epoch, start_batch, **reading)
+                    ),
+                    PREFETCH_BATCHES,
+                )
+                for b, device_batch in feed:
+                    state, metrics = steps[stage](state, device_batch, base_key)
                     step_i += 1
                     loss = float(metrics["loss"])
                     gnorm = float(metrics["grad_norm"])
@@ -693,6 +708,7 @@ def train(
                         ckpt.save(step_i, state, meta_at(*position))
                         status = "interrupted"
                         break
+                feed.close()
                 if status == "interrupted":
                     break
                 start_batch = 0
@@ -742,6 +758,8 @@ def train(
                         break
         best = ckpt.best_value()
     finally:
+        if feed is not None:
+            feed.close()  # stops its thread wherever the loop left
         if bar is not None:
             bar.close()
         log.close()
