@@ -40,7 +40,13 @@ def cmd_convert(args):
 def cmd_windows(args):
     from cdstraj_jax.data.pipeline import format_summary, make_windows
 
-    summary = make_windows(args.tracks, args.out, _load_config(args).data, overwrite=args.overwrite)
+    summary = make_windows(
+        args.tracks,
+        args.out,
+        _load_config(args).data,
+        overwrite=args.overwrite,
+        workers=args.workers,
+    )
     print(format_summary(summary))
 
 
@@ -238,6 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="KEY=VALUE", help="override, e.g. data.t0_stride=2"
     )
     w.add_argument("--overwrite", action="store_true", help="replace an existing directory")
+    w.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="processes that window time buckets (default: one per CPU, at most 8; tables "
+        "under 200,000 rows are windowed in one process)",
+    )
     w.set_defaults(func=cmd_windows)
 
     i = sub.add_parser(

@@ -66,12 +66,26 @@ def make_windows(
     cfg: DataConfig | None = None,
     *,
     overwrite: bool = False,
+    workers: int | None = None,
 ) -> dict:
-    """Windows a track table file into a sample directory; returns the inspect summary."""
+    """Windows a track table file into a sample directory; returns the inspect summary.
+
+    Args:
+        workers: processes (:func:`cdstraj_jax.data.dataset.write_samples`).
+    """
     if os.path.exists(out_dir) and not overwrite:
         raise InputError(out_dir, "exists; pass --overwrite to replace it")
     cfg = DataConfig() if cfg is None else cfg
-    write_samples(tracks_path, out_dir, cfg, source_paths=[str(tracks_path)], overwrite=overwrite)
+    if workers is not None and workers < 1:
+        raise InputError(None, f"--workers {workers}: need at least 1")
+    write_samples(
+        tracks_path,
+        out_dir,
+        cfg,
+        source_paths=[str(tracks_path)],
+        overwrite=overwrite,
+        workers=workers,
+    )
     return summarize_samples(out_dir)
 
 
