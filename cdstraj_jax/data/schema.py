@@ -270,7 +270,10 @@ def write_tracks(table: pa.Table, path: str | os.PathLike) -> None:
     """Validates ``table`` and writes it to ``path`` as Parquet, atomically."""
     validate_tracks(table, source=path)
     with atomic_path(path) as tmp:
-        pq.write_table(table.replace_schema_metadata(TRACK_SCHEMA.metadata), tmp)
+        # Row groups of 128k rows: what a streaming reader decodes at a time.
+        pq.write_table(
+            table.replace_schema_metadata(TRACK_SCHEMA.metadata), tmp, row_group_size=1 << 17
+        )
 
 
 def read_tracks(path: str | os.PathLike) -> pa.Table:

@@ -568,7 +568,8 @@ def simulate_tracks(
         FileExistsError: ``out`` exists and not ``overwrite``.
         SumoNotFoundError, InputError, RuntimeError: as :func:`simulate`.
     """
-    from cdstraj_jax.data.schema import concat_tracks, summarize_tracks, write_tracks
+    from cdstraj_jax.data.schema import merge_track_summaries, partial_track_summary
+    from cdstraj_jax.data.track_store import TrackWriter
 
     out = Path(out)
     if out.exists() and not overwrite:
@@ -578,27 +579,31 @@ def simulate_tracks(
         raise InputError(None, f"--seeds {list(seeds)}: a seed is repeated")
     with tempfile.TemporaryDirectory(prefix="cdstraj-sim-") as tmp:
         sim_dir = Path(fcd_dir) if fcd_dir is not None else Path(tmp) / "sim"
-        if seeds is None:
-            fcd = simulate(sim_dir, config=cfg, overwrite=overwrite)
-            table = read_simulation(fcd)
-            version_dir = sim_dir
-        else:
-            # Everything is simulated before anything is written, so a failing seed leaves
-            # no partial table behind.
-            tables = []
-            for seed in seeds:
-                run_cfg = dataclasses.replace(cfg, seed=seed)
-                fcd = simulate(sim_dir / f"seed{seed}", config=run_cfg, overwrite=overwrite)
-                tables.append(read_simulation(fcd))
-            table = concat_tracks(tables)
-            fcd, version_dir = sim_dir, fcd.parent
-        write_tracks(table, out)
+        # One seed's table in memory at a time; nothing is written at `out` unless every
+        # seed simulated (TrackWriter).
+        summaries = []
+        with TrackWriter(out) as writer:
+            if seeds is None:
+                fcd = simulate(sim_dir, config=cfg, overwrite=overwrite)
+                version_dir = sim_dir
+                table = read_simulation(fcd)
+                writer.add(table, source=fcd)
+                summaries.append(partial_track_summary(table))
+            else:
+                for seed in seeds:
+                    run_cfg = dataclasses.replace(cfg, seed=seed)
+                    fcd = simulate(sim_dir / f"seed{seed}", config=run_cfg, overwrite=overwrite)
+                    table = read_simulation(fcd)
+                    writer.add(table, source=fcd)
+                    summaries.append(partial_track_summary(table))
+                    del table
+                fcd, version_dir = sim_dir, fcd.parent
         version = json.loads((version_dir / "simulation.json").read_text())["sumo_version"]
     return {
         "out": str(out),
         "fcd": str(fcd) if fcd_dir is not None else None,
         "sumo_version": version,
-        **summarize_tracks(table),
+        **merge_track_summaries(summaries),
     }
 
 
