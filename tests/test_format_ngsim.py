@@ -411,3 +411,91 @@ def test_location_without_global_time(tmp_path):
     names = [c for c in COLUMNS if c != "Global_Time"]
     path = write_csv(tmp_path / "e.csv", rows, location="peachtree", order=names + ["Location"])
     assert set(col(ngsim.read([path]), "scene")) == {"e_peachtree"}
+
+
+# --------------------------------------------------------------------------------------------
+# NGSIM text export (cdstraj_jax.data.formats.ngsim_text): the reader's inverse
+
+
+def _bundled():
+    from cdstraj_jax.data.bundled import bundled_tracks_path
+    from cdstraj_jax.data.schema import read_tracks
+
+    return read_tracks(bundled_tracks_path())
+
+
+def test_write_ngsim_round_trips_through_the_reader(tmp_path):
+    import pyarrow.compute as pc
+
+    from cdstraj_jax.data.formats.ngsim_text import write_ngsim
+
+    tracks = _bundled()
+    tracks = tracks.filter(pc.less(tracks.column("t"), 100.0))  # 10 s of each of the 10 scenes
+    scenes = sorted(set(col(tracks, "scene")))
+    paths = write_ngsim(tracks, tmp_path, block_rows=777)  # blocks end inside scenes
+    assert paths == [tmp_path / f"{s}.txt" for s in scenes]
+    first = paths[0].read_text().splitlines()[0].split()
+    assert len(first) == len(COLUMNS) and all(
+        v.lstrip("-").replace(".", "").isdigit() for v in first
+    )
+    back = ngsim.read(paths)
+    assert back.num_rows == tracks.num_rows
+    for name in ("scene", "agent_id", "frame", "t", "lane", "agent_type"):
+        assert col(back, name) == col(tracks, name), name
+    for name in ("x", "y", "length", "width"):
+        np.testing.assert_allclose(col(back, name), col(tracks, name), rtol=0, atol=1e-3)
+    # The reader re-derives velocities from positions over +-0.5 s: close, not equal.
+    dv = np.hypot(
+        np.subtract(col(back, "vx"), col(tracks, "vx")),
+        np.subtract(col(back, "vy"), col(tracks, "vy")),
+    )
+    assert np.median(dv) < 0.2 and np.percentile(dv, 90) < 1.0
+    # One block or many: the same bytes.
+    again = write_ngsim(tracks, tmp_path / "one", block_rows=10**9)
+    assert [p.read_bytes() for p in again] == [p.read_bytes() for p in paths]
+
+
+def test_write_ngsim_columns_classes_and_refusals(tmp_path):
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from cdstraj_jax.data.formats.ngsim_text import write_ngsim
+
+    tracks = _bundled()
+    first = tracks.column("agent_id")[0].as_py()
+    keep = pc.and_(
+        pc.equal(tracks.column("scene"), "sumo_highway_seed0"),
+        pc.equal(tracks.column("agent_id"), first),
+    )
+    one = tracks.filter(keep).slice(0, 3)
+    one = one.set_column(
+        one.schema.get_field_index("lane"), "lane", pa.array([2, None, 3], pa.int32())
+    )
+    one = one.set_column(
+        one.schema.get_field_index("agent_type"), "agent_type", pa.array(["bus"] * 3)
+    )
+    (path,) = write_ngsim(one, tmp_path)
+    rows = np.loadtxt(path, ndmin=2)
+    assert rows.shape == (3, len(COLUMNS))
+    get = {c: rows[:, j] for j, c in enumerate(COLUMNS)}
+    t = np.array(col(one, "t"))
+    np.testing.assert_array_equal(get["Vehicle_ID"], [first] * 3)
+    np.testing.assert_array_equal(get["Frame_ID"], np.round(t * 10))
+    np.testing.assert_array_equal(get["Global_Time"], np.round(t * 1000))
+    np.testing.assert_array_equal(get["Total_Frames"], [3, 3, 3])
+    np.testing.assert_array_equal(get["Lane_ID"], [2, 0, 3])
+    np.testing.assert_array_equal(get["v_Class"], [2, 2, 2])  # bus: written as a car
+    np.testing.assert_allclose(get["Local_Y"], np.array(col(one, "x")) / FT, atol=5e-4)
+    np.testing.assert_allclose(get["Local_X"], -np.array(col(one, "y")) / FT, atol=5e-4)
+    speed = np.hypot(col(one, "vx"), col(one, "vy"))
+    np.testing.assert_allclose(get["v_Vel"], speed / FT, atol=5e-4)
+    assert col(ngsim.read([path]), "lane") == [2, None, 3]
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        write_ngsim(one, tmp_path)
+    assert write_ngsim(one, tmp_path, overwrite=True) == [path]
+    shifted = one.set_column(one.schema.get_field_index("t"), "t", pc.add(one.column("t"), 0.04))
+    with pytest.raises(InputError, match="not on the 0.1 s grid"):
+        write_ngsim(shifted, tmp_path / "off")
+    assert not (tmp_path / "off" / "sumo_highway_seed0.txt").exists()
+    with pytest.raises(InputError, match="missing track column"):
+        write_ngsim(one.drop_columns(["lane"]), tmp_path / "x")
