@@ -5,7 +5,8 @@ seed with :func:`cdstraj_jax.data.simulate.simulate`, converts each FCD with
 :func:`~cdstraj_jax.data.simulate.read_simulation`, writes every scene as an NGSIM trajectory
 text file with :func:`cdstraj_jax.data.formats.ngsim_text.write_ngsim` and all of them as one
 track table (what ``cdstraj simulate --config configs/sumo_ngsim_scale.py --seeds 0 1 2``
-writes, here with the FCD kept and each step timed). Layout of ``--out``::
+writes, here with the FCD kept and each step timed), one seed in memory at a time. Layout of
+``--out``::
 
     fcd/seed<N>/sumo_ngsim_scale_seed<N>.xml   the FCD (and the network, demand, SUMO log)
     ngsim/sumo_ngsim_scale_seed<N>.txt         one NGSIM text file per scene (feet)
@@ -31,11 +32,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 
 from cdstraj_jax.data.formats.ngsim_text import write_ngsim
-from cdstraj_jax.data.schema import concat_tracks, summarize_tracks, write_tracks
+from cdstraj_jax.data.schema import merge_track_summaries, partial_track_summary
 from cdstraj_jax.data.simulate import load_sim_config, read_simulation, simulate
+from cdstraj_jax.data.track_store import TrackWriter
 from cdstraj_jax.io import write_json
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sumo_ngsim_scale.py"
@@ -48,48 +49,54 @@ def _peak_rss_mib() -> int:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
-def _vehicles(table: pa.Table) -> int:
-    return int(summarize_tracks(table)["agents"])
-
-
 def _emit(record: dict, lines: list) -> None:
     lines.append(record)
     print(json.dumps(record), flush=True)
 
 
 def build(out: Path, *, seeds=SEEDS, duration_s: float | None = None, overwrite=False) -> list:
-    """Simulates, converts and writes everything under ``out``; returns the JSON records."""
+    """Simulates, converts and writes everything under ``out``; returns the JSON records.
+
+    One seed's table is in memory at a time: each goes to its NGSIM file and to a
+    :class:`~cdstraj_jax.data.track_store.TrackWriter`, as in ``simulate_tracks``.
+    """
     cfg = load_sim_config(CONFIG, duration_s=duration_s)
     parquet = out / "tracks.parquet"
     if parquet.exists() and not overwrite:
         raise FileExistsError(f"{parquet}: exists; refusing to overwrite (pass --overwrite)")
     lines: list = []
-    tables = []
+    summaries, speeds = [], []
+    parquet_s = 0.0
     start = time.perf_counter()
-    for seed in seeds:
+    with TrackWriter(parquet) as writer:
+        for seed in seeds:
+            t0 = time.perf_counter()
+            fcd = simulate(out / "fcd" / f"seed{seed}", seed=seed, config=cfg, overwrite=overwrite)
+            t1 = time.perf_counter()
+            table = read_simulation(fcd)
+            t2 = time.perf_counter()
+            summaries.append(partial_track_summary(table))
+            speeds.append(np.hypot(table.column("vx").to_numpy(), table.column("vy").to_numpy()))
+            vehicles = summaries[-1]["agents"]
+            _emit({"product": "fcd", "path": str(fcd), "rows": table.num_rows,
+                   "vehicles": vehicles, "bytes": fcd.stat().st_size,
+                   "wall_s": round(t1 - t0, 1), "read_s": round(t2 - t1, 1)}, lines)  # fmt: skip
+            t_txt = time.perf_counter()
+            (txt,) = write_ngsim(table, out / "ngsim", overwrite=overwrite)
+            t3 = time.perf_counter()
+            _emit({"product": "ngsim_txt", "path": str(txt), "rows": table.num_rows,
+                   "vehicles": vehicles, "bytes": txt.stat().st_size,
+                   "wall_s": round(t3 - t_txt, 1)}, lines)  # fmt: skip
+            writer.add(table, source=fcd)
+            del table
+            parquet_s += time.perf_counter() - t3
         t0 = time.perf_counter()
-        fcd = simulate(out / "fcd" / f"seed{seed}", seed=seed, config=cfg, overwrite=overwrite)
-        t1 = time.perf_counter()
-        table = read_simulation(fcd)
-        t2 = time.perf_counter()
-        tables.append(table)
-        vehicles = _vehicles(table)
-        _emit({"product": "fcd", "path": str(fcd), "rows": table.num_rows, "vehicles": vehicles,
-               "bytes": fcd.stat().st_size, "wall_s": round(t1 - t0, 1),
-               "read_s": round(t2 - t1, 1)}, lines)  # fmt: skip
-        (txt,) = write_ngsim(table, out / "ngsim", overwrite=overwrite)
-        _emit({"product": "ngsim_txt", "path": str(txt), "rows": table.num_rows,
-               "vehicles": vehicles, "bytes": txt.stat().st_size,
-               "wall_s": round(time.perf_counter() - t2, 1)}, lines)  # fmt: skip
-    t0 = time.perf_counter()
-    table = concat_tracks(tables)
-    del tables
-    write_tracks(table, parquet)
-    summary = summarize_tracks(table)
-    _emit({"product": "tracks", "path": str(parquet), "rows": table.num_rows,
+    parquet_s += time.perf_counter() - t0  # TrackWriter.close: the parts into one file
+    summary = merge_track_summaries(summaries)
+    _emit({"product": "tracks", "path": str(parquet), "rows": summary["rows"],
            "vehicles": summary["agents"], "bytes": parquet.stat().st_size,
-           "wall_s": round(time.perf_counter() - t0, 1)}, lines)  # fmt: skip
-    speed = np.hypot(table.column("vx").to_numpy(), table.column("vy").to_numpy())
+           "wall_s": round(parquet_s, 1)}, lines)  # fmt: skip
+    speed = np.concatenate(speeds)
     _emit({
         "product": "summary",
         "config": str(CONFIG.relative_to(CONFIG.parent.parent)),
@@ -113,7 +120,7 @@ def build(out: Path, *, seeds=SEEDS, duration_s: float | None = None, overwrite=
             "sumo": round(sum(r["wall_s"] for r in lines if r["product"] == "fcd"), 1),
             "read_fcd": round(sum(r["read_s"] for r in lines if r["product"] == "fcd"), 1),
             "write_ngsim": round(sum(r["wall_s"] for r in lines if r["product"] == "ngsim_txt"), 1),
-            "concat_write_parquet": lines[-1]["wall_s"],
+            "write_parquet": lines[-1]["wall_s"],
             "total": round(time.perf_counter() - start, 1),
         },
         "peak_rss_mib": _peak_rss_mib(),

@@ -24,9 +24,10 @@ Measured on seeds 0 1 2 (SUMO 1.28.0, 2 CPU cores)::
     rows below 5 m/s                9.4 %
     lane changes                    20,484 (6,378 vehicles; the merge counts as one)
     rows by type                    cars 83.6 %, trucks 16.4 %
-    FCD XML                         1.26 GB (3 files); NGSIM text 0.80 GB; Parquet 162 MB
-    wall time                       SUMO 477 s (150-178 s a seed), FCD -> tracks 32 s,
-                                    NGSIM text 14 s, Parquet 14 s; 9 min in all
+    FCD XML                         1.26 GB (3 files); NGSIM text 0.80 GB; Parquet 179 MB
+    wall time                       SUMO 295 s (82-125 s a seed; 150-178 s on a busier
+                                    machine), FCD -> tracks 33 s, NGSIM text 10 s,
+                                    Parquet 7 s; 6 min in all, 1.9 GB peak RSS
 
 (NGSIM US-101's speeds: 1.5 / 11.8 / 14.1 / 16.7 / 19.3 m/s on the 14 training scenes of
 ``configs/ngsim.py``.) The same table without the FCD or the NGSIM files::
