@@ -174,6 +174,54 @@ def figure(results: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def one_scene(src: Path, dest: Path, *, gap_s: float = 60.0) -> None:
+    """The scenes of ``src/tracks.parquet`` laid end to end as ONE scene, into ``dest``.
+
+    Scene ``i``'s times and frames are shifted past the end of scene ``i - 1`` plus ``gap_s``
+    and its agent ids by ``i * 10**7``, so a 3 × 15-minute set becomes one 45-minute recording
+    with the same rows: what shows that windowing's memory does not grow with a scene's length.
+    Writes ``tracks.parquet`` and the NGSIM text of that scene (``ngsim/``).
+    """
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from cdstraj_jax.data.formats.ngsim_text import write_ngsim
+    from cdstraj_jax.data.schema import TRACK_SCHEMA
+    from cdstraj_jax.data.track_store import scan_tracks
+
+    dest.mkdir(parents=True, exist_ok=True)
+    name = f"{src.name}_one_scene"
+    t_shift, f_shift, index, scene, end_t, end_f = 0.0, 0, -1, None, 0.0, 0
+    tmp = dest / ".tracks.parquet"
+    with pq.ParquetWriter(tmp, TRACK_SCHEMA) as w:
+        for piece in scan_tracks(src / "tracks.parquet"):
+            s = piece.column("scene")[0].as_py()
+            if s != scene:
+                scene, index = s, index + 1
+                dt = float(np.median(np.diff(piece.column("t").to_numpy()[:50]))) or 0.1
+                t0 = float(pc.min(piece.column("t")).as_py())
+                f0 = int(pc.min(piece.column("frame")).as_py())
+                t_shift = (end_t + gap_s - t0) if index else 0.0
+                f_shift = (end_f + int(round(gap_s / dt)) - f0) if index else 0
+            t = pc.add(piece.column("t"), t_shift)
+            frame = pc.add(piece.column("frame"), f_shift)
+            end_t = max(end_t, float(pc.max(t).as_py()))
+            end_f = max(end_f, int(pc.max(frame).as_py()))
+            cols = {n: piece.column(n) for n in piece.column_names}
+            cols.update(
+                scene=pa.array([name] * piece.num_rows),
+                t=t,
+                frame=frame,
+                agent_id=pc.add(piece.column("agent_id"), index * 10**7),
+            )
+            w.write_table(pa.table(cols).cast(TRACK_SCHEMA))
+    tmp.replace(dest / "tracks.parquet")
+    table = pq.read_table(dest / "tracks.parquet")
+    write_ngsim(table, dest / "ngsim", overwrite=True)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="out/scale", help="input sets (benchmarks/scale_data.py)")
@@ -186,7 +234,14 @@ def main():
     )
     p.add_argument("--figure", help="write the log-log figure here")
     p.add_argument("--results", help="also write the JSON lines here")
+    p.add_argument(
+        "--one-scene",
+        metavar="SET",
+        help="first build SET_one_scene in --data: SET's scenes laid end to end as one scene",
+    )
     args = p.parse_args()
+    if args.one_scene:
+        one_scene(Path(args.data) / args.one_scene, Path(args.data) / f"{args.one_scene}_one_scene")
     data = Path(args.data)
     sets = args.sets or sorted(d.name for d in data.iterdir() if (d / "tracks.parquet").exists())
     results = []

@@ -150,3 +150,25 @@ def test_outputs_honour_the_umask(tmp_path, umask):
     assert (tmp_path / "s").stat().st_mode & 0o777 == 0o777 & ~umask
     for f in (tmp_path / "s").iterdir():
         assert f.stat().st_mode & 0o777 == 0o666 & ~umask, f.name
+
+
+def test_convert_reads_one_group_at_a_time(tmp_path, monkeypatch):
+    """`convert` hands the reader one file per call and writes scenes sorted."""
+    from cdstraj_jax.data import formats, pipeline
+    from cdstraj_jax.data.formats.ngsim_text import write_ngsim
+
+    table = read_tracks(BUNDLED)
+    scenes = sorted(pc.unique(table["scene"]).to_pylist())[:3]
+    files = write_ngsim(table.filter(pc.is_in(table["scene"], pa.array(scenes))), tmp_path / "ng")
+    calls = []
+    real = formats.read
+    monkeypatch.setattr(
+        formats,
+        "read",
+        lambda fmt, group, **kw: calls.append(list(group)) or real(fmt, group, **kw),
+    )
+    summary = pipeline.convert("ngsim", [str(f) for f in reversed(files)], tmp_path / "t.parquet")
+    assert [len(c) for c in calls] == [1, 1, 1]
+    out = read_tracks(tmp_path / "t.parquet")
+    assert sorted(set(out["scene"].to_pylist())) == out["scene"].unique().to_pylist()
+    assert summary["scenes"] == 3 and summary["rows"] == out.num_rows
