@@ -115,13 +115,30 @@ def test_writer_with_interleaved_scene_ranges(tmp_path):
 
 def test_writer_refuses_a_scene_twice_and_leaves_nothing(tmp_path):
     table = read_tracks(BUNDLED).slice(0, 500)
-    with pytest.raises(InputError, match="also comes from an earlier input"):
+    with pytest.raises(InputError, match="also comes from a.xml"):
         with TrackWriter(tmp_path / "t.parquet") as w:
-            w.add(table)
-            w.add(table)
+            w.add(table, source="a.xml")
+            w.add(table, source="b.xml")
     assert list(tmp_path.iterdir()) == []
     write_tracks(table, tmp_path / "ok.parquet")  # the in-memory path is unchanged
     assert read_tracks(tmp_path / "ok.parquet").equals(table)
+
+
+def test_pieces_of_one_scene_from_one_source_in_any_order(tmp_path):
+    table = read_tracks(BUNDLED)
+    scene = table.filter(pc.equal(table["scene"], table["scene"][0]))
+    agents = np.unique(scene["agent_id"].to_numpy())
+    halves = [
+        scene.filter(pc.is_in(scene["agent_id"], pa.array(a))) for a in np.array_split(agents, 2)
+    ]
+    with TrackWriter(tmp_path / "t.parquet") as w:
+        w.add(halves[1], source="f.txt")
+        w.add(halves[0], source="f.txt")
+    assert read_tracks(tmp_path / "t.parquet").equals(scene)
+    with pytest.raises(InputError, match="duplicate frame"):  # an agent in both pieces
+        with TrackWriter(tmp_path / "u.parquet") as w:
+            w.add(halves[0], source="f.txt")
+            w.add(halves[0].slice(0, 10), source="f.txt")
 
 
 def test_an_unusable_out_fails_before_anything_is_read(tmp_path):
@@ -161,10 +178,10 @@ def test_convert_reads_one_group_at_a_time(tmp_path, monkeypatch):
     scenes = sorted(pc.unique(table["scene"]).to_pylist())[:3]
     files = write_ngsim(table.filter(pc.is_in(table["scene"], pa.array(scenes))), tmp_path / "ng")
     calls = []
-    real = formats.read
+    real = formats.read_pieces
     monkeypatch.setattr(
         formats,
-        "read",
+        "read_pieces",
         lambda fmt, group, **kw: calls.append(list(group)) or real(fmt, group, **kw),
     )
     summary = pipeline.convert("ngsim", [str(f) for f in reversed(files)], tmp_path / "t.parquet")

@@ -49,12 +49,12 @@ def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
     summaries = []
     with TrackWriter(out) as writer:
         for group in groups:
-            table = formats.read(fmt, group, **options)
-            meta = table.schema.metadata or {}
-            dropped += int(meta.get(DUPLICATES_KEY, b"0"))
-            writer.add(table, source=group[0])
-            summaries.append(partial_track_summary(table))
-            del table
+            for table in formats.read_pieces(fmt, group, **options):
+                meta = table.schema.metadata or {}
+                dropped += int(meta.get(DUPLICATES_KEY, b"0"))
+                writer.add(table, source=group[0])
+                summaries.append(partial_track_summary(table))
+                del table
         if dropped or fmt == "ngsim":
             writer.metadata[DUPLICATES_KEY] = str(dropped).encode()
     return merge_track_summaries(summaries)

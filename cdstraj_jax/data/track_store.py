@@ -150,12 +150,13 @@ def scene_names(source) -> list[str]:
 
 
 class TrackWriter:
-    """Writes tables of whole scenes, added in any order, as one sorted track table file.
+    """Writes tables of whole agents, added in any order, as one sorted track table file.
 
     Each added table is validated and spilled to a temporary Parquet file beside ``path``;
-    :meth:`close` copies the scenes into ``path`` in sorted order (row group by row group when
-    the added tables cover disjoint scene ranges, scene by scene otherwise) and renames it into
-    place. Nothing is left at ``path`` unless the whole table was written.
+    :meth:`close` copies them into ``path`` in ``(scene, agent_id)`` order (row group by row
+    group when the added tables cover disjoint ranges, scene by scene otherwise) and renames
+    it into place. A scene may arrive in several tables only from one source (a reader's
+    pieces of one file). Nothing is left at ``path`` unless the whole table was written.
 
     Args:
         path: the track table file to write.
@@ -173,34 +174,35 @@ class TrackWriter:
             self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
         except OSError as e:
             raise InputError(self.path, f"cannot write here ({e.strerror or e})") from None
-        self._parts: list[tuple[str, str, Path]] = []  # (first scene, last scene, file)
-        self._scenes: dict[str, int] = {}
-        self._sources: list[str] = []
+        self._parts: list[tuple[tuple, tuple, Path]] = []  # (first key, last key, file)
+        self._scene_source: dict[str, str] = {}
         self.rows = 0
 
     def add(self, table: pa.Table, *, source=None) -> None:
-        """Adds a validated table holding whole scenes that no earlier table held.
+        """Adds a validated table of whole agents.
 
         Args:
-            source: the input the table was read from, named when a scene repeats.
+            source: the input the table was read from; a scene that an earlier table of
+                another source held is refused, naming both.
         """
         if table.num_rows == 0:
             return
         validate_tracks(table, source=source or self.path)
-        scenes = pc.unique(table.column("scene")).to_pylist()
-        for s in scenes:
-            if s in self._scenes:
+        name = os.fspath(source) if source is not None else f"input {len(self._parts)}"
+        for s in pc.unique(table.column("scene")).to_pylist():
+            if self._scene_source.setdefault(s, name) != name:
                 raise InputError(
                     source or self.path,
-                    f"scene '{s}' also comes from {self._sources[self._scenes[s]]} (rename "
-                    "one of the files)",
+                    f"scene '{s}' also comes from {self._scene_source[s]} (rename one of the "
+                    "files)",
                 )
-            self._scenes[s] = len(self._parts)
-        self._sources.append(os.fspath(source) if source is not None else "an earlier input")
         part = self._dir / f"part-{len(self._parts):06d}.parquet"
         pq.write_table(table, part, row_group_size=ROW_GROUP_ROWS)
-        first = table.column("scene")[0].as_py()
-        self._parts.append((first, table.column("scene")[-1].as_py(), part))
+
+        def key(i):
+            return (table.column("scene")[i].as_py(), table.column("agent_id")[i].as_py())
+
+        self._parts.append((key(0), key(-1), part))
         self.rows += table.num_rows
 
     def close(self) -> None:
@@ -219,12 +221,22 @@ class TrackWriter:
                             for i in range(pf.num_row_groups):
                                 writer.write_table(pf.read_row_group(i).cast(schema))
                     else:
-                        for scene in sorted(self._scenes):
-                            part = self._parts[self._scenes[scene]][2]
-                            table = pq.read_table(part, filters=[("scene", "=", scene)])
-                            writer.write_table(table.cast(schema), row_group_size=ROW_GROUP_ROWS)
+                        for scene in sorted(self._scene_source):
+                            writer.write_table(self._scene(scene, schema), ROW_GROUP_ROWS)
         finally:
             self.abort()
+
+    def _scene(self, scene: str, schema: pa.Schema) -> pa.Table:
+        """One scene gathered from every part that holds it, sorted and validated."""
+        tables = [
+            pq.read_table(part, filters=[("scene", "=", scene)])
+            for first, last, part in self._parts
+            if first[0] <= scene <= last[0]
+        ]
+        table = pa.concat_tables(tables).combine_chunks()
+        table = table.sort_by([("agent_id", "ascending"), ("frame", "ascending")])
+        validate_tracks(table, source=self.path)
+        return table.cast(schema)
 
     def abort(self) -> None:
         """Removes the temporary parts without writing anything."""

@@ -25,6 +25,18 @@ def read(fmt: str, paths, **options) -> pa.Table:
     return module.read([str(p) for p in paths], **options)
 
 
+def read_pieces(fmt: str, paths, **options):
+    """Yields ``paths``'s track table in pieces: an NGSIM text file of more than one block in
+    blocks of whole vehicles (:mod:`cdstraj_jax.data.formats.ngsim_stream`), anything else
+    whole (:func:`read`)."""
+    if fmt == "ngsim" and len(paths) == 1:
+        from cdstraj_jax.data.formats.ngsim_stream import read_pieces as ngsim_pieces
+
+        yield from ngsim_pieces(os.fspath(paths[0]), **options)
+    else:
+        yield read(fmt, paths, **options)
+
+
 COMMONROAD_GROUP = 64
 """CommonRoad files read together (in parallel) as one group."""
 

@@ -300,7 +300,11 @@ def _scenes(raw: _Raw, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_one(path: str, units: str, velocity_window: int, min_heading_speed: float):
-    raw = _load(path)
+    return _convert(_load(path), path, units, velocity_window, min_heading_speed)
+
+
+def _convert(raw: _Raw, path: str, units: str, velocity_window: int, min_heading_speed: float):
+    """``(table, duplicates dropped)`` of a file's (or a block's) rows."""
     canon = {_canonical(n): n for n in raw.names}
 
     def num(c, **kw):
