@@ -148,27 +148,43 @@ def table(results: list[dict]) -> str:
 
 
 def figure(results: list[dict], path: Path) -> None:
+    """Time and peak memory against rows, log-log; a set whose name ends in ``_one_scene`` is
+    drawn as hollow markers (the same rows as one scene), the others joined by lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for command in dict.fromkeys(r["command"] for r in results):
-        rs = sorted((r for r in results if r["command"] == command), key=lambda r: r["rows"])
-        x = [r["rows"] for r in rs]
-        axes[0].plot(x, [r["wall_s"] for r in rs], "o-", label=command)
-        axes[1].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=command)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for i, command in enumerate(dict.fromkeys(r["command"] for r in results)):
+        color = f"C{i}"
+        rs = [r for r in results if r["command"] == command]
+        many = sorted(
+            (r for r in rs if not r["set"].endswith("_one_scene")), key=lambda r: r["rows"]
+        )
+        one = [r for r in rs if r["set"].endswith("_one_scene")]
+        for ax, key in zip(axes, ("wall_s", "peak_rss_mb"), strict=True):
+            ax.plot([r["rows"] for r in many], [r[key] for r in many], "o-", color=color,
+                    label=command)  # fmt: skip
+            ax.plot([r["rows"] for r in one], [r[key] for r in one], "o", color=color,
+                    mfc="white", ms=8)  # fmt: skip
+    axes[0].plot([], [], "o", color="grey", mfc="white", label="45 min as one scene")
     axes[0].set_ylabel("wall time (s)")
-    axes[1].set_ylabel("peak resident memory, process tree (MB)")
-    axes[1].axhline(2048, color="grey", ls="--", lw=1, label="2 GB bound")
+    axes[1].set_ylabel("peak resident memory of the process tree (MB)")
+    axes[1].axhline(2048, color="grey", ls="--", lw=1)
+    axes[1].text(1.05e6, 2100, "2 GB bound", color="grey", fontsize=8)
+    millions = FuncFormatter(lambda v, _: f"{v / 1e6:g}M")
     for ax in axes:
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("track-table rows")
+        ax.xaxis.set_major_formatter(millions)
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xticks([1e6, 3e6, 9e6])
+        ax.set_xlabel("track-table rows (5, 15, 45 min)")
         ax.grid(True, which="both", alpha=0.3)
-    axes[1].legend(fontsize=8)
-    fig.suptitle("convert / windows / inspect on the simulated NGSIM-size freeway (2 cores)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("cdstraj convert / inspect / windows on the full-size simulated freeway, 2 cores")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -233,6 +249,12 @@ def main():
         default=["convert-sumo", "convert-ngsim", "inspect-tracks", "windows", "inspect-samples"],
     )
     p.add_argument("--figure", help="write the log-log figure here")
+    p.add_argument(
+        "--from-results",
+        nargs="*",
+        help="JSON-lines files to draw and tabulate "
+        "instead of measuring (later files replace earlier (set, command) entries)",
+    )
     p.add_argument("--results", help="also write the JSON lines here")
     p.add_argument(
         "--one-scene",
@@ -242,6 +264,16 @@ def main():
     args = p.parse_args()
     if args.one_scene:
         one_scene(Path(args.data) / args.one_scene, Path(args.data) / f"{args.one_scene}_one_scene")
+    if args.from_results:
+        merged: dict = {}
+        for f in args.from_results:
+            for line in Path(f).read_text().splitlines():
+                r = json.loads(line)
+                merged[(r["set"], r["command"])] = r
+        print(table(list(merged.values())))
+        if args.figure:
+            figure(list(merged.values()), Path(args.figure))
+        return
     data = Path(args.data)
     sets = args.sets or sorted(d.name for d in data.iterdir() if (d / "tracks.parquet").exists())
     results = []
