@@ -9,6 +9,7 @@ old output or nothing.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -100,3 +101,36 @@ def sha256_files(paths) -> str:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
+
+
+LOCK_NAME = ".lock"
+
+
+@contextlib.contextmanager
+def directory_lock(directory: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Holds an exclusive advisory lock on ``directory`` (made if missing) for ``what``.
+
+    The lock is ``fcntl.flock`` on ``directory/.lock``, which holds the owner's pid: the kernel
+    releases it when the owner exits, however it exits, so a crashed run leaves no stale lock.
+
+    Raises:
+        InputError: another process holds it (named by its pid).
+    """
+    from cdstraj_jax.errors import InputError
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise InputError(
+                directory, f"in use by another {what} (pid {holder}); wait for it or use another"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield directory
+    finally:
+        os.close(fd)  # releases the lock

@@ -24,6 +24,7 @@ import dataclasses
 import functools
 import json
 import math
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -36,12 +37,13 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from cdstraj_jax.config import Config, DataConfig, config_diff, to_dict
+from cdstraj_jax.config_rules import validate as validate_config
 from cdstraj_jax.data.augment import mirror_batch
 from cdstraj_jax.data.dataset import MANIFEST, SampleDataset
 from cdstraj_jax.data.loader import Prefetch
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.evaluation.evaluate import evaluate_params
-from cdstraj_jax.io import write_json
+from cdstraj_jax.io import LOCK_NAME, directory_lock, write_json
 from cdstraj_jax.models import cdstraj as model
 from cdstraj_jax.training import distributed, losses
 from cdstraj_jax.training.checkpoint import CHECKPOINT_KINDS, Checkpointer
@@ -504,7 +506,26 @@ def data_readers(cfg: Config) -> int:
     return readers
 
 
-def train(
+def train(cfg: Config, workdir: str, data_dir: str, **kwargs) -> dict:
+    """Trains ``cfg`` on the samples in ``data_dir`` into ``workdir`` (see :func:`_train`),
+    holding the workdir's lock (:func:`cdstraj_jax.io.directory_lock`): a second ``train`` on
+    the same workdir is refused in one line while this one runs. In a multi-process run
+    process 0 holds it. A workdir that this call made and left empty is removed."""
+    workdir = Path(workdir)
+    validate_config(cfg)  # built in Python, not through override(): checked here
+    if not distributed.is_primary():
+        return _train(cfg, workdir, data_dir, **kwargs)
+    created = not workdir.exists()
+    try:
+        with directory_lock(workdir, "cdstraj train"):
+            return _train(cfg, workdir, data_dir, **kwargs)
+    except BaseException:
+        if created and workdir.is_dir() and {p.name for p in workdir.iterdir()} <= {LOCK_NAME}:
+            shutil.rmtree(workdir, ignore_errors=True)
+        raise
+
+
+def _train(
     cfg: Config,
     workdir: str,
     data_dir: str,
