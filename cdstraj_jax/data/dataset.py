@@ -48,6 +48,24 @@ FORMAT_VERSION = 2
 """2: array columns are fixed-size binary (the array's little-endian bytes); 1: fixed-size
 lists of the flattened values. Both are read."""
 
+SAMPLE_KEYS = (
+    "hist_len",
+    "fut_len",
+    "sample_hz",
+    "base_hz",
+    "grid_lon_cells",
+    "grid_cell_m",
+    "grid_lanes",
+    "lane_width_m",
+    "lat_window_s",
+    "lat_offset_m",
+    "lon_hist_s",
+    "lon_fut_s",
+    "braking_ratio",
+)
+"""The data settings a trained model depends on: samples must have been windowed with the
+model's values of these."""
+
 SCALAR_COLUMNS = {
     "dataset": pa.string(),
     "scene": pa.string(),
@@ -82,6 +100,9 @@ def sample_arrays(cfg: DataConfig) -> dict[str, tuple[tuple[int, ...], np.dtype]
         "nbr_fut_mask": ((n, f), b),
     }
 
+
+SPLIT_KEY = b"cdstraj.split"
+"""Schema metadata of a shard: the split it was written for (checked when it is read)."""
 
 ROW_GROUP = 512
 """Samples per Parquet row group of a shard: the unit the loader reads (about 8 MB)."""
@@ -183,7 +204,9 @@ class _ShardWriter:
     def _flush(self, n: int):
         merged = pa.concat_tables(self.pending)
         name = f"{self.split}-{len(self.shards):05d}.parquet"
-        self.futures.append(self.pool.submit(write_shard, merged.slice(0, n), self.dir / name))
+        head = merged.slice(0, n)
+        head = head.replace_schema_metadata({**head.schema.metadata, SPLIT_KEY: self.split})
+        self.futures.append(self.pool.submit(write_shard, head, self.dir / name))
         while len(self.futures) > 2:  # bounds the shards held in memory
             self.futures.popleft().result()
         self.shards.append(name)
@@ -325,8 +348,10 @@ class SampleDataset:
         self._groups: dict[str, list[int]] = {}
 
     def check_compatible(self, cfg: DataConfig) -> None:
-        """Raises if the samples were windowed with other lengths/grid than ``cfg`` expects."""
-        for key in ("hist_len", "fut_len", "sample_hz", "grid_lon_cells", "grid_lanes"):
+        """Raises if the samples were windowed with settings that change what a sample holds
+        (:data:`SAMPLE_KEYS`: lengths, rates, the neighbour grid, the maneuver rules) other
+        than ``cfg``'s; which ``t0`` were taken (the strides, the split) may differ."""
+        for key in SAMPLE_KEYS:
             have, want = getattr(self.data_config, key), getattr(cfg, key)
             if have != want:
                 raise InputError(
@@ -358,7 +383,7 @@ class SampleDataset:
 
     def load(self, split: str) -> dict[str, np.ndarray]:
         """The whole split as arrays, in stored order."""
-        self._check_split(split)
+        self.blocks(split)  # the shards are the split's, and hold its count
         parts = [self._read_shard(s) for s in self.manifest["splits"][split]["shards"]]
         if not parts:
             return self._empty()
@@ -374,20 +399,37 @@ class SampleDataset:
         return out
 
     def blocks(self, split: str) -> list[tuple[str, int, int]]:
-        """Every ``(shard, row group, samples)`` of a split in stored order (the footers)."""
+        """Every ``(shard, row group, samples)`` of a split in stored order, from the footers,
+        which are checked against the manifest: each shard must have been written for this
+        split, and their samples must add up to the manifest's count."""
         self._check_split(split)
         out = []
-        for name in self.manifest["splits"][split]["shards"]:
+        names = self.manifest["splits"][split]["shards"]
+        for name in names:
             if name not in self._groups:
                 path = self.path / name
                 try:
                     meta = pq.ParquetFile(path).metadata
                 except (OSError, pa.ArrowInvalid) as e:
                     raise self._read_error(path, e) from None
+                written_for = (meta.metadata or {}).get(SPLIT_KEY)
+                if written_for is not None and written_for.decode() != split:
+                    raise InputError(
+                        self.path / MANIFEST,
+                        f"field 'splits.{split}.shards': {name} holds samples of split "
+                        f"'{written_for.decode()}'",
+                    )
                 self._groups[name] = [
                     meta.row_group(i).num_rows for i in range(meta.num_row_groups)
                 ]
             out.extend((name, i, n) for i, n in enumerate(self._groups[name]))
+        total = sum(b[2] for b in out)
+        if total != self.num_samples(split):
+            raise InputError(
+                self.path / MANIFEST,
+                f"field 'splits.{split}.samples': value {self.num_samples(split)}, but its "
+                f"{len(names)} shard(s) hold {total}",
+            )
         return out
 
     def num_batches(
@@ -399,10 +441,11 @@ class SampleDataset:
         fewest, with ``drop_last``); the others pad.
         """
         local = _local_batch(batch_size, num_readers)
+        blocks = self.blocks(split)  # checked against the manifest
         if num_readers == 1:
             n = self.num_samples(split)
             return n // local if drop_last else -(-n // local)
-        rows = reader_rows(self.blocks(split), num_readers)
+        rows = reader_rows(blocks, num_readers)
         return num_local_batches(rows, local, drop_last)
 
     def batches(
