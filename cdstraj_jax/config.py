@@ -443,7 +443,8 @@ def override(cfg, assignments: list[str] | dict):
     """Returns ``cfg`` with dotted-key overrides applied (``"data.hist_len=16"``).
 
     Raises:
-        InputError: a key does not exist or a value does not parse.
+        InputError: a key does not exist, a value does not parse, or (for a
+            :class:`Config`) a value breaks its rule (:mod:`cdstraj_jax.config_rules`).
     """
     items = assignments.items() if isinstance(assignments, dict) else []
     if not isinstance(assignments, dict):
@@ -455,6 +456,10 @@ def override(cfg, assignments: list[str] | dict):
             items.append((k.strip(), v.strip()))
     for key, value in items:
         cfg = _set(cfg, key.split("."), value, key)
+    if isinstance(cfg, Config):
+        from cdstraj_jax.config_rules import validate
+
+        validate(cfg)
     return cfg
 
 
@@ -488,10 +493,18 @@ def load_config(path: str | os.PathLike, overrides=(), *, kind: type = Config):
         raise InputError(path, "config file does not exist")
     spec = importlib.util.spec_from_file_location("cdstraj_config", path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as e:
+        raise InputError(path, f"line {e.lineno}: {e.msg}") from None
+    except Exception as e:  # the file's own code failed: one line, not its traceback
+        raise InputError(path, f"cannot load ({type(e).__name__}: {e})") from None
     if not hasattr(module, "get_config"):
         raise InputError(path, "config file defines no get_config()")
-    cfg = module.get_config()
+    try:
+        cfg = module.get_config()
+    except Exception as e:
+        raise InputError(path, f"get_config() failed ({type(e).__name__}: {e})") from None
     if not isinstance(cfg, kind):
         what = "model Config" if kind is Config else kind.__name__
         raise InputError(path, f"get_config() returns a {type(cfg).__name__}, not a {what}")
