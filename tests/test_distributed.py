@@ -6,6 +6,7 @@ program."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -282,8 +283,11 @@ def test_data_readers_must_divide_the_batch_and_match_the_processes():
     assert loop.data_readers(override(base, ["train.data_readers=4"])) == 4
     with pytest.raises(InputError, match="not divisible by 3 data readers"):
         loop.data_readers(override(base, ["train.data_readers=3"]))
+    with pytest.raises(InputError, match="'train.data_readers': value 0"):
+        override(base, ["train.data_readers=0"])  # refused by its rule (config_rules)
+    built = dataclasses.replace(base, train=dataclasses.replace(base.train, data_readers=0))
     with pytest.raises(InputError, match="train.data_readers: value 0"):
-        loop.data_readers(override(base, ["train.data_readers=0"]))
+        loop.data_readers(built)  # a config built in Python reaches the loop's own check
 
 
 def test_readers_together_give_the_global_batches_and_their_augmentation(tmp_path, tracks_builder):
