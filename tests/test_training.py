@@ -167,6 +167,42 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, samples, mo
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(leaves(state)))
 
 
+def test_a_huge_step_never_leaves_its_parameters_as_the_last_good_checkpoint(tmp_path, samples):
+    """lr 1e30: the first update makes finite parameters of ~1e30 whose loss is not finite.
+    That state must not be saved as good (it was, when the loss checked was the one computed
+    before the update)."""
+    from cdstraj_jax.config import override
+
+    cfg = override(CFG, ["train.learning_rate=1e30", "train.checkpoint_every_steps=1"])
+    with pytest.raises(TrainingDiverged, match=r"step (\d+): loss (nan|inf)") as e:
+        loop.train(cfg, tmp_path / "h", samples, progress=False)
+    diverged = int(e.value.args[0].split()[1].rstrip(":"))
+    ck = Checkpointer(tmp_path / "h")
+    last = ck.latest_step()
+    ck.close()
+    # The state of step `diverged - 1` gave the non-finite loss: it, and nothing after, is kept.
+    assert last is not None and last <= diverged - 2
+    assert f"last good checkpoint is step {last}" in str(e.value)
+    state, _ = restore_last(tmp_path / "h", cfg)
+    values = jax.tree.leaves(leaves(state))
+    assert all(np.isfinite(x).all() and np.abs(x).max() < 1e6 for x in values)
+
+
+def test_a_rejected_update_keeps_the_state(samples):
+    """The step applies an update only when the loss, gradient and new parameters are finite."""
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    opt, mesh, fns = loop.compiled_steps(CFG, 10, tuple(jax.devices()[:1]))
+    state = loop.init_state(CFG, opt)
+    before = jax.tree.map(np.asarray, state)
+    _, batch = next(iter(loop.train_batch(SampleDataset(samples), CFG, 0)))
+    batch = {**batch, "fut": np.full_like(batch["fut"], np.nan)}
+    new, metrics = fns["mse"](state, loop._device_batch(batch, mesh), jax.random.key(0))
+    assert not bool(metrics["finite"])
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(new), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+
+
 def steps_per_epoch_of(samples):
     from cdstraj_jax.data.dataset import SampleDataset
 

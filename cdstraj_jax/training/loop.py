@@ -183,8 +183,15 @@ def make_train_step(
         ema = state.ema
         if ema is not None:
             ema = ema_update(ema, params, ema_decay_at(cfg.train.ema_decay, state.step))
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
+        gnorm = optax.tree.norm(grads)
         new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
+        # An update is accepted only if the loss, the gradient and every new parameter are
+        # finite; otherwise the state stays as it was, so nothing non-finite is ever saved.
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
+        for leaf in jax.tree.leaves(params):
+            finite &= jnp.all(jnp.isfinite(leaf))
+        new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, state)
+        metrics = {"loss": loss, "grad_norm": gnorm, "finite": finite, **parts}
         return new, metrics
 
     if mesh is None:
@@ -506,6 +513,25 @@ def data_readers(cfg: Config) -> int:
     return readers
 
 
+def _copy(tree):
+    """A copy of a state on its devices, safe from the next step's donation."""
+    return jax.tree.map(jnp.copy, tree)
+
+
+def _diverged(step, loss, gnorm, ckpt, workdir, *, what="loss") -> TrainingDiverged:
+    last = ckpt.latest_step()
+    kept = (
+        f"The last good checkpoint is step {last} in {workdir / 'checkpoints' / 'last'}"
+        if last is not None
+        else "No checkpoint was saved before it"
+    )
+    value = f"{what} {loss}" + ("" if gnorm is None else f", gradient norm {gnorm}")
+    return TrainingDiverged(
+        f"step {step}: {value}, or the update, is not finite; stopped (the update was not "
+        f"applied). {kept}"
+    )
+
+
 def train(cfg: Config, workdir: str, data_dir: str, **kwargs) -> dict:
     """Trains ``cfg`` on the samples in ``data_dir`` into ``workdir`` (see :func:`_train`),
     holding the workdir's lock (:func:`cdstraj_jax.io.directory_lock`): a second ``train`` on
@@ -689,18 +715,20 @@ def _train(
                     ),
                     PREFETCH_BATCHES,
                 )
+                pending = None  # a periodic checkpoint waiting for its loss to be finite
                 for b, device_batch in feed:
                     state, metrics = steps[stage](state, device_batch, base_key)
                     step_i += 1
                     loss = float(metrics["loss"])
                     gnorm = float(metrics["grad_norm"])
-                    if not (math.isfinite(loss) and math.isfinite(gnorm)):
-                        last = ckpt.latest_step()
-                        raise TrainingDiverged(
-                            f"step {step_i}: loss {loss}, gradient norm {gnorm} is not finite; "
-                            f"stopped. The last good checkpoint is step {last} in "
-                            f"{workdir / 'checkpoints' / 'last'}"
-                        )
+                    if not (bool(metrics["finite"]) and math.isfinite(gnorm)):
+                        raise _diverged(step_i, loss, gnorm, ckpt, workdir)
+                    if pending is not None:
+                        # This step's loss was computed with the pending state's parameters:
+                        # they are good, so it is saved (a state whose parameters give a
+                        # non-finite loss, such as 1e30 after a huge step, is never saved).
+                        ckpt.save(*pending)
+                        pending = None
                     # After an epoch's last batch the position is (epoch, steps_per_epoch), not
                     # (epoch + 1, 0): a run resumed from there still validates this epoch.
                     position = (epoch, b + 1)
@@ -715,20 +743,23 @@ def _train(
                             "stage": stage,
                             "steps_per_s": rate,
                         }
-                        rec.update({k: float(v) for k, v in metrics.items()})
+                        rec.update({k: float(v) for k, v in metrics.items() if k != "finite"})
                         log.write(rec)
                         if bar is not None:
                             bar.set_postfix(loss=f"{loss:.3f}", stage=stage, sps=f"{rate:.1f}")
                     if bar is not None:
                         bar.update(1)
                     if step_i % tc.checkpoint_every_steps == 0:
-                        ckpt.save(step_i, state, meta_at(*position))
+                        pending = (step_i, _copy(state), meta_at(*position))
                     # Every process stops at the same step, whichever of them had the signal.
                     stop = distributed.any_process(bool(interrupt.flag))
                     if stop or (stop_after_steps is not None and step_i >= stop_after_steps):
                         ckpt.save(step_i, state, meta_at(*position))
                         status = "interrupted"
                         break
+                # A pending checkpoint is of this last step, which the epoch's end saves (after
+                # its validation) or the interrupt has just saved.
+                pending = None
                 feed.close()
                 if status == "interrupted":
                     break
@@ -756,6 +787,8 @@ def _train(
                     rec.update({f"val_{k}": v for k, v in val.items()})
                     log.write(rec)
                     metric = rec.get(tc.best_metric)
+                    if metric is not None and not math.isfinite(metric):
+                        raise _diverged(step_i, metric, None, ckpt, workdir, what="validation")
                 if select_last:
                     if not validated:  # so `cdstraj inspect` counts the epochs
                         log.write({"kind": "epoch", "step": step_i, "epoch": epoch, "stage": stage})
