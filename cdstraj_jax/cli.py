@@ -11,6 +11,24 @@ from concurrent.futures.process import BrokenProcessPool
 from cdstraj_jax.errors import InputError, TrainingDiverged
 
 
+def strict_json(obj) -> str:
+    """JSON that any parser reads: a NaN or infinite number (a diverged model's RMSE) is
+    written as null, never as the bare NaN token."""
+    import json
+    import math
+
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(obj), allow_nan=False)
+
+
 def _parse_options(pairs):
     out = {}
     for p in pairs or []:
@@ -131,7 +149,6 @@ def _run_or_ensemble(args):
 
 
 def cmd_evaluate(args):
-    import json
 
     from cdstraj_jax.evaluation.evaluate import evaluate_run
 
@@ -148,7 +165,7 @@ def cmd_evaluate(args):
         **_prediction_kwargs(args),
     )
     if args.json:
-        print(json.dumps(result))
+        print(strict_json(result))
     else:
         from cdstraj_jax.data.pipeline import format_summary
 
@@ -156,7 +173,6 @@ def cmd_evaluate(args):
 
 
 def cmd_compare(args):
-    import json
 
     from cdstraj_jax.evaluation.evaluate import compare_predictors
     from cdstraj_jax.evaluation.significance import format_comparison
@@ -172,7 +188,7 @@ def cmd_compare(args):
         ensemble=args.ensemble,
         **_prediction_kwargs(args),
     )
-    print(json.dumps(result) if args.json else format_comparison(result))
+    print(strict_json(result) if args.json else format_comparison(result))
 
 
 def cmd_predict(args):

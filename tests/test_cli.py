@@ -139,3 +139,16 @@ def test_inspect_names_the_bad_line_of_a_runs_metrics_log(tmp_path, capsys):
     assert main(["inspect", str(run)]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["best"]["val_rmse_mean_m"] == 2.5 and s["epochs_run"] == 1 and s["stopped_early"]
+
+
+def test_json_output_never_holds_bare_nan():
+    """A diverged model's NaN RMSE is printed as null: the output stays valid JSON."""
+    import json
+
+    import numpy as np
+
+    from cdstraj_jax.cli import strict_json
+
+    text = strict_json({"rmse_m": {"1s": np.float64("nan"), "5s": 2.5}, "x": [float("inf")]})
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"rmse_m": {"1s": None, "5s": 2.5}, "x": [None]}
