@@ -112,6 +112,8 @@ def cmd_train(args):
     print(format_summary(summary))
     if summary["status"] == "interrupted":
         print(f"interrupted at step {summary['step']}; continue with --resume", file=sys.stderr)
+        if summary.get("signal"):  # 130 for SIGINT, 143 for SIGTERM, as a shell reports them
+            return 128 + signal.Signals[summary["signal"]].value
 
 
 def _prediction_kwargs(args) -> dict:
@@ -412,7 +414,7 @@ def main(argv=None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
-        args.func(args)
+        code = args.func(args)
     except KeyboardInterrupt:
         print(f"cdstraj {args.command}: interrupted", file=sys.stderr)
         return 130
@@ -442,7 +444,7 @@ def main(argv=None) -> int:
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
-    return 0
+    return code or 0
 
 
 if __name__ == "__main__":

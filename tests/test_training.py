@@ -287,9 +287,9 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path, samples):
         time.sleep(0.5)
     proc.send_signal(15)
     stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 0, stderr[-2000:]
+    assert proc.returncode == 143, stderr[-2000:]  # 128 + SIGTERM, so scripts can tell
     summary = json.loads(stdout)
-    assert summary["status"] == "interrupted"
+    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM"
     assert "continue with --resume" in stderr
     ck = Checkpointer(tmp_path / "w")
     assert ck.latest_step() == summary["step"]

@@ -693,7 +693,7 @@ def _train(
             "readers": readers,
         }
 
-    feed = None
+    feed, stopped_by = None, None
     try:
         with _Interrupt() as interrupt:
             while epoch < epochs:
@@ -755,7 +755,7 @@ def _train(
                     stop = distributed.any_process(bool(interrupt.flag))
                     if stop or (stop_after_steps is not None and step_i >= stop_after_steps):
                         ckpt.save(step_i, state, meta_at(*position))
-                        status = "interrupted"
+                        status, stopped_by = "interrupted", interrupt.flag
                         break
                 # A pending checkpoint is of this last step, which the epoch's end saves (after
                 # its validation) or the interrupt has just saved.
@@ -827,4 +827,6 @@ def _train(
         "best": {} if select_last else {tc.best_metric: best},
         "checkpoint_selection": tc.checkpoint_selection or "val",
         "train_s": train_s(),
+        # The signal that stopped the run ("SIGTERM", "SIGINT"; None otherwise).
+        "signal": stopped_by,
     }
