@@ -494,3 +494,29 @@ def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path, monkeypatch):
             err = capsys.readouterr().err.strip()
             assert len(err.splitlines()) == 1 and needle in err, err
         assert not (tmp_path / f"bad-{command}").exists()
+
+
+def test_a_bare_or_broken_run_is_one_line_and_left_as_it_was(run, tmp_path):
+    import shutil
+
+    from cdstraj_jax.errors import InputError
+    from cdstraj_jax.evaluation.evaluate import load_run
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(run / "run" / "config.json", bare / "config.json")
+    with pytest.raises(InputError, match="holds no checkpoint yet"):
+        load_run(bare)
+    assert sorted(p.name for p in bare.iterdir()) == ["config.json"]  # no checkpoints/ made
+
+    (bare / "config.json").write_text("{not json")
+    with pytest.raises(InputError, match="not a readable run config"):
+        load_run(bare)
+
+    broken = tmp_path / "broken"
+    shutil.copytree(run / "run", broken)
+    for f in (broken / "checkpoints").rglob("*"):
+        if f.is_file() and f.stat().st_size > 1000:  # every array file: cut to its first bytes
+            f.write_bytes(f.read_bytes()[:100])
+    with pytest.raises(InputError, match="checkpoint is unreadable"):
+        load_run(broken)

@@ -280,17 +280,31 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDat
     cfg_path = workdir / "config.json"
     if not cfg_path.exists():
         raise InputError(workdir, "not a training workdir (no config.json)")
-    cfg = from_dict(json.loads(cfg_path.read_text()))
+    try:
+        cfg = from_dict(json.loads(cfg_path.read_text()))
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise InputError(cfg_path, f"not a readable run config ({e})") from None
     if data is not None:
         data.check_compatible(cfg.data)
+    from cdstraj_jax.training.loop import has_checkpoint, init_state, make_optimizer
+
+    if not has_checkpoint(workdir):  # before the checkpointer, which would make its folders
+        raise InputError(workdir, "holds no checkpoint yet (train it, or --resume it, first)")
     ck = Checkpointer(workdir)
     try:
         if which == "best" and ck.best.best_step() is None:
             which = "last"
-        from cdstraj_jax.training.loop import init_state, make_optimizer
-
         state_target = init_state(cfg, make_optimizer(cfg, 1))
-        state, meta = ck.restore(state_target, which=which)
+        try:
+            state, meta = ck.restore(state_target, which=which)
+        except InputError:
+            raise
+        except Exception as e:  # orbax's own error for a corrupt or truncated checkpoint
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+            raise InputError(
+                workdir / "checkpoints" / which,
+                f"checkpoint is unreadable ({type(e).__name__}: {first})",
+            ) from None
         return cfg, state.eval_params, int(meta["step"])
     finally:
         ck.close()
