@@ -103,6 +103,31 @@ def build_tracks(agents, *, scene="s", dataset="synthetic"):
     return make_track_table(cols)
 
 
+def tiny_tracks(n_scenes=5):
+    """``n_scenes`` 9.5 s scenes of four agents with lane changes and braking: a tiny training
+    set (tests/test_training.py, test_distributed.py, test_evaluation_run.py)."""
+    from cdstraj_jax.data.schema import concat_tracks
+
+    tables = []
+    for s in range(n_scenes):
+        agents = []
+        for a in range(4):
+            lane = np.where(np.arange(95) < 40 + 5 * a, 1 + a % 3, 1 + (a + s) % 3)
+            agents.append(
+                straight_agent(
+                    a + 1,
+                    x0=9.0 * a,
+                    y0=-3.7 * (a % 3),
+                    frames=range(0, 95),
+                    speed=10.0 + a + s,
+                    accel=-0.4 * (a == 2),
+                    lane=lane,
+                )
+            )
+        tables.append(build_tracks(agents, scene=f"sc{s}"))
+    return concat_tracks(tables)
+
+
 @pytest.fixture
 def tracks_builder():
     return build_tracks, straight_agent

@@ -21,10 +21,10 @@ import pytest
 
 from cdstraj_jax.config import Config, DataConfig, load_config, override
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
-from cdstraj_jax.data.schema import concat_tracks
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.training import loop
 from cdstraj_jax.training.checkpoint import Checkpointer
+from tests.conftest import tiny_tracks
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 300  # a hung collective fails the test instead of blocking the suite
@@ -79,27 +79,6 @@ def get_config():
         ),
     )
 """
-
-
-def tiny_tracks(build_tracks, straight_agent, n_scenes=5):
-    tables = []
-    for s in range(n_scenes):
-        agents = []
-        for a in range(4):
-            lane = np.where(np.arange(95) < 40 + 5 * a, 1 + a % 3, 1 + (a + s) % 3)
-            agents.append(
-                straight_agent(
-                    a + 1,
-                    x0=9.0 * a,
-                    y0=-3.7 * (a % 3),
-                    frames=range(0, 95),
-                    speed=10.0 + a + s,
-                    accel=-0.4 * (a == 2),
-                    lane=lane,
-                )
-            )
-        tables.append(build_tracks(agents, scene=f"sc{s}"))
-    return concat_tracks(tables)
 
 
 def free_port() -> int:
@@ -205,9 +184,9 @@ STOP_AT = 5  # mid-way through the first epoch, after the periodic checkpoint at
 
 
 @pytest.mark.slow
-def test_two_processes_train_as_one_process_with_two_devices(tmp_path, tracks_builder):
+def test_two_processes_train_as_one_process_with_two_devices(tmp_path):
     data = tmp_path / "samples"
-    write_samples(tiny_tracks(*tracks_builder), data, DATA_CFG)
+    write_samples(tiny_tracks(), data, DATA_CFG)
     assert len(SampleDataset(data).manifest["splits"]["train"]["shards"]) == 5
     cfg_file = tmp_path / "tiny_distributed.py"
     cfg_file.write_text(CONFIG_FILE)
@@ -290,9 +269,9 @@ def test_data_readers_must_divide_the_batch_and_match_the_processes():
         loop.data_readers(built)  # a config built in Python reaches the loop's own check
 
 
-def test_readers_together_give_the_global_batches_and_their_augmentation(tmp_path, tracks_builder):
+def test_readers_together_give_the_global_batches_and_their_augmentation(tmp_path):
     data = tmp_path / "samples"
-    write_samples(tiny_tracks(*tracks_builder), data, DATA_CFG)
+    write_samples(tiny_tracks(), data, DATA_CFG)
     ds = SampleDataset(data)
     cfg = load_config(_write(tmp_path / "cfg.py", CONFIG_FILE))
     assert cfg.train.mirror_prob > 0

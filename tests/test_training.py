@@ -19,36 +19,14 @@ import pytest
 from cdstraj_jax.cli import main
 from cdstraj_jax.config import DataConfig, TrainConfig, override, refit
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
-from cdstraj_jax.data.schema import concat_tracks
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.training import loop
 from cdstraj_jax.training.checkpoint import Checkpointer
 from cdstraj_jax.training.summary import summarize_run
-from tests.conftest import build_tracks, straight_agent
+from tests.conftest import tiny_tracks
 from tests.test_models import TINY
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def tiny_tracks(n_scenes=5):
-    tables = []
-    for s in range(n_scenes):
-        agents = []
-        for a in range(4):
-            lane = np.where(np.arange(95) < 40 + 5 * a, 1 + a % 3, 1 + (a + s) % 3)
-            agents.append(
-                straight_agent(
-                    a + 1,
-                    x0=9.0 * a,
-                    y0=-3.7 * (a % 3),
-                    frames=range(0, 95),
-                    speed=10.0 + a + s,
-                    accel=-0.4 * (a == 2),
-                    lane=lane,
-                )
-            )
-        tables.append(build_tracks(agents, scene=f"sc{s}"))
-    return concat_tracks(tables)
 
 
 DATA_CFG = DataConfig(t0_stride=4, split_fractions=(0.6, 0.2, 0.2))
