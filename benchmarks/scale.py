@@ -115,18 +115,17 @@ def run_set(name: str, src: Path, work: Path, commands: list[str]) -> list[dict]
     for command, cmd in plan:
         r = measure(cmd)
         r.update(set=name, command=command)
-        r.update(size_of(name, src, work, command))
+        r.update(size_of(src, work, command))
         r.pop("stdout")
         results.append(r)
         print(json.dumps(r), flush=True)
     return results
 
 
-def size_of(name, src, work, command) -> dict:
+def size_of(src, work, command) -> dict:
     import pyarrow.parquet as pq
 
-    meta = json.loads((src / "meta.json").read_text()) if (src / "meta.json").exists() else {}
-    out = {"rows": pq.ParquetFile(src / "tracks.parquet").metadata.num_rows, **meta}
+    out = {"rows": pq.ParquetFile(src / "tracks.parquet").metadata.num_rows}
     manifest = work / "samples" / "manifest.json"
     if command.startswith(("windows", "inspect-samples")) and manifest.exists():
         m = json.loads(manifest.read_text())

@@ -329,7 +329,6 @@ class Windower:
                     while len(pending) > 2 * self.workers:
                         yield from drain(block=False)
                         if len(pending) > 2 * self.workers:
-                            scene0, task0, future0, last0 = pending[0]
-                            future0.result()  # wait for the oldest
+                            pending[0][2].result()  # wait for the oldest
                     yield from drain(block=False)
             yield from drain(block=True)

@@ -441,11 +441,7 @@ class SampleDataset:
         fewest, with ``drop_last``); the others pad.
         """
         local = _local_batch(batch_size, num_readers)
-        blocks = self.blocks(split)  # checked against the manifest
-        if num_readers == 1:
-            n = self.num_samples(split)
-            return n // local if drop_last else -(-n // local)
-        rows = reader_rows(blocks, num_readers)
+        rows = reader_rows(self.blocks(split), num_readers)  # blocks: checked against the manifest
         return num_local_batches(rows, local, drop_last)
 
     def batches(

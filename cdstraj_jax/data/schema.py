@@ -282,15 +282,13 @@ def read_tracks(path: str | os.PathLike) -> pa.Table:
     Raises:
         InputError: the file is missing, not Parquet, or fails :func:`validate_tracks`.
     """
-    if not os.path.exists(path):
-        raise InputError(path, "no such file")
+    from cdstraj_jax.data.track_store import open_tracks  # it builds on this module
+
+    pf = open_tracks(path)
     try:
-        table = pq.read_table(path)
+        table = pf.read()
     except (pa.ArrowInvalid, OSError) as e:
         raise InputError(path, f"not a readable Parquet file ({e})") from None
-    meta = table.schema.metadata or {}
-    if meta.get(b"cdstraj.table") != b"tracks":
-        raise InputError(path, "not a cdstraj track table (convert it with `cdstraj convert`)")
     validate_tracks(table, source=path)
     return table
 

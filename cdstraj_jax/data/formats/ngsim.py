@@ -398,6 +398,18 @@ def _convert(raw: _Raw, path: str, units: str, velocity_window: int, min_heading
     return table, dropped
 
 
+def options(units, velocity_window, min_heading_speed) -> dict:
+    """The reader's options, checked and normalised (:func:`read`'s arguments)."""
+    check_option("units", units, ("ft", "m"))
+    return {
+        "units": units,
+        "velocity_window": number_option(
+            "velocity_window", velocity_window, integer=True, minimum=1, strict=False
+        ),
+        "min_heading_speed": number_option("min_heading_speed", min_heading_speed, strict=False),
+    }
+
+
 def duplicates_dropped(table: pa.Table) -> int:
     """How many exact duplicate rows :func:`read` dropped (0 if not recorded)."""
     return int((table.schema.metadata or {}).get(METADATA_KEY, b"0"))
@@ -431,14 +443,10 @@ def read(
     paths = [os.fspath(paths)] if isinstance(paths, (str, os.PathLike)) else list(paths)
     if not paths:
         raise InputError(None, "no input files")
-    check_option("units", units, ("ft", "m"))
-    velocity_window = number_option(
-        "velocity_window", velocity_window, integer=True, minimum=1, strict=False
-    )
-    min_heading_speed = number_option("min_heading_speed", min_heading_speed, strict=False)
+    opts = options(units, velocity_window, min_heading_speed)
     tables, total, seen = [], 0, {}
     for p in paths:
-        table, dropped = _read_one(os.fspath(p), units, velocity_window, min_heading_speed)
+        table, dropped = _read_one(os.fspath(p), **opts)
         for scene in pc.unique(table.column("scene")).to_pylist():
             if scene in seen:
                 raise InputError(

@@ -23,10 +23,8 @@ import pyarrow as pa
 from cdstraj_jax.data.formats import ngsim
 from cdstraj_jax.data.formats.tracks import (
     RowLocator,
-    check_option,
     first_line,
     is_number,
-    number_option,
 )
 
 BLOCK_BYTES = 64 << 20
@@ -105,14 +103,7 @@ def read_pieces(
     """
     path = os.fspath(path)
     block_bytes = BLOCK_BYTES if block_bytes is None else block_bytes
-    check_option("units", units, ("ft", "m"))
-    velocity_window = number_option(
-        "velocity_window", velocity_window, integer=True, minimum=1, strict=False
-    )
-    min_heading_speed = number_option("min_heading_speed", min_heading_speed, strict=False)
-    options = dict(
-        units=units, velocity_window=velocity_window, min_heading_speed=min_heading_speed
-    )
+    options = ngsim.options(units, velocity_window, min_heading_speed)
     if not os.path.exists(path):
         raise ngsim.InputError(path, "no such file")
     line, skipped = first_line(path)
