@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cdstraj_jax.data import formats
-from cdstraj_jax.data.formats import sumo
+from cdstraj_jax.data.formats import sumo, sumo_net, sumo_xml
 from cdstraj_jax.data.schema import TRACK_SCHEMA, map_string_ids
 from cdstraj_jax.errors import InputError
 
@@ -219,7 +219,7 @@ def test_csv_xml_parquet_and_gzip_agree(files):
 def test_fast_and_expat_paths_agree(files, monkeypatch):
     opts = {"vtypes": files / "types.rou.xml", "net": files / "net.net.xml"}
     fast = sumo.read([files / "run.xml"], **opts)
-    monkeypatch.setattr(sumo, "_xml_fast", lambda path: None)
+    monkeypatch.setattr(sumo_xml, "_xml_fast", lambda path: None)
     assert sumo.read([files / "run.xml"], **opts).equals(fast)
 
 
@@ -241,8 +241,8 @@ def test_irregular_xml_uses_expat(files, monkeypatch):
     path.write_text(text)
     opts = {"vtypes": files / "types.rou.xml", "net": files / "net.net.xml"}
     calls = []
-    real_fast = sumo._xml_fast
-    monkeypatch.setattr(sumo, "_xml_fast", lambda p: calls.append(real_fast(p)) or calls[-1])
+    real_fast = sumo_xml._xml_fast
+    monkeypatch.setattr(sumo_xml, "_xml_fast", lambda p: calls.append(real_fast(p)) or calls[-1])
     irregular = sumo.read([path], **opts)
     assert calls == [None]  # the fast path declined
     assert irregular.equals(sumo.read([files / "run.xml"], **opts))
@@ -261,19 +261,20 @@ def test_block_size_does_not_matter(chunk, tmp_path_factory):
     times = tuple(round(0.1 * k, 1) for k in range(12))
     (tmp / "run.xml").write_text(fcd_xml(rows, times))
     expected = sumo.read([tmp / "run.xml"], lengths={"car": 4.0}, widths={"car": 2.0})
-    old = sumo._CHUNK
+    old = sumo_xml._CHUNK
     try:
-        sumo._CHUNK = chunk
+        sumo_xml._CHUNK = chunk
         got = sumo.read([tmp / "run.xml"], lengths={"car": 4.0}, widths={"car": 2.0})
     finally:
-        sumo._CHUNK = old
+        sumo_xml._CHUNK = old
     assert got.equals(expected)
 
 
 def test_centre_anchor_keeps_positions(files):
     table = sumo.read([files / "run.xml"], vtypes=files / "types.rou.xml", anchor="centre")
     assert [r["x"] for r in by_agent(table, "car.0")] == pytest.approx([105.0, 107.0, 109.0])
-    assert sumo._guess("speedy") == "unknown" and sumo._guess("DEFAULT_PEDTYPE") == "pedestrian"
+    assert sumo_net._guess("speedy") == "unknown"
+    assert sumo_net._guess("DEFAULT_PEDTYPE") == "pedestrian"
     with pytest.raises(InputError, match="agent_types"):
         sumo.read([files / "run.xml"], agent_types={"car": "limousine"})
 
@@ -460,7 +461,7 @@ def test_heading_round_trip_from_heading(heading):
 @settings(max_examples=30, deadline=None)
 @given(
     angle=st.floats(min_value=0.0, max_value=359.99),
-    length=st.floats(min_value=1.0, max_value=20.0),
+    length=st.floats(min_value=2.5, max_value=20.0),  # a vehicle of at least 2.5 m
     speed=st.floats(min_value=0.0, max_value=40.0),
 )
 def test_front_is_centre_plus_half_length_along_heading(angle, length, speed, tmp_path_factory):

@@ -27,12 +27,17 @@ def read(fmt: str, paths, **options) -> pa.Table:
 
 def read_pieces(fmt: str, paths, **options):
     """Yields ``paths``'s track table in pieces: an NGSIM text file of more than one block in
-    blocks of whole vehicles (:mod:`cdstraj_jax.data.formats.ngsim_stream`), anything else
-    whole (:func:`read`)."""
+    blocks of whole vehicles (:mod:`cdstraj_jax.data.formats.ngsim_stream`), a long SUMO FCD
+    file in pieces of whole vehicles (:mod:`cdstraj_jax.data.formats.sumo_stream`), anything
+    else whole (:func:`read`)."""
     if fmt == "ngsim" and len(paths) == 1:
         from cdstraj_jax.data.formats.ngsim_stream import read_pieces as ngsim_pieces
 
         yield from ngsim_pieces(os.fspath(paths[0]), **options)
+    elif fmt == "sumo":
+        from cdstraj_jax.data.formats.sumo import read_pieces as sumo_pieces
+
+        yield from sumo_pieces([os.fspath(p) for p in paths], **options)
     else:
         yield read(fmt, paths, **options)
 
