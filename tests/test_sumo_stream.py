@@ -133,6 +133,8 @@ def streamed(path, **opts):
     first = [p["agent_id"][0].as_py() for p in pieces]
     last = [p["agent_id"][-1].as_py() for p in pieces]
     assert first[0] == 0 and all(b + 1 == a for a, b in zip(first[1:], last[:-1], strict=True))
+    for p, a, b in zip(pieces, first, last, strict=True):  # at most PIECE_ROWS rows,
+        assert p.num_rows <= sumo_stream.PIECE_ROWS or a == b  # unless one vehicle has more
     return pa.concat_tables(pieces), len(pieces)
 
 

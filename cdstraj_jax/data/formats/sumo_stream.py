@@ -63,7 +63,8 @@ from cdstraj_jax.errors import InputError
 STREAM_BYTES = 64 << 20
 """Files larger than this are streamed (a ``.gz`` file counts 8 times its size)."""
 PIECE_ROWS = 1 << 17
-"""Rows converted at a time (more when one vehicle alone has more)."""
+"""Rows converted at a time, at most (more when one vehicle alone has more); one row group of
+the track table (:data:`cdstraj_jax.data.track_store.ROW_GROUP_ROWS`)."""
 TMP_DIR: str | None = None
 """Where the runs are spilled (None: :func:`tempfile.gettempdir`)."""
 
@@ -274,15 +275,14 @@ class _Spill:
     # ---- pass 2
 
     def ranges(self, piece_rows: int) -> list[tuple[int, int]]:
-        """Consecutive vehicle ranges of about ``piece_rows`` rows each."""
+        """Consecutive vehicle ranges of at most ``piece_rows`` rows (or one vehicle)."""
         out, lo, acc = [], 0, 0
         for a, c in enumerate(self.counts.tolist()):
+            if acc and acc + c > piece_rows:
+                out.append((lo, a))
+                lo, acc = a, 0
             acc += c
-            if acc >= piece_rows:
-                out.append((lo, a + 1))
-                lo, acc = a + 1, 0
-        if lo < len(self.counts):
-            out.append((lo, len(self.counts)))
+        out.append((lo, len(self.counts)))
         return out
 
     def piece(self, lo: int, hi: int, scene: str) -> pa.Table:
