@@ -98,11 +98,17 @@ def run_set(name: str, src: Path, work: Path, commands: list[str]) -> list[dict]
     plan = []
     if "convert-sumo" in commands and fcd:
         plan.append(
-            ("convert-sumo", cdstraj("convert", "sumo", *fcd, "--out", work / "sumo.parquet"))
+            (
+                "convert-sumo",
+                cdstraj("convert", "sumo", *fcd, "--out", work / "sumo.parquet", "--overwrite"),
+            )
         )
     if "convert-ngsim" in commands and ngsim:
         plan.append(
-            ("convert-ngsim", cdstraj("convert", "ngsim", *ngsim, "--out", work / "ngsim.parquet"))
+            (
+                "convert-ngsim",
+                cdstraj("convert", "ngsim", *ngsim, "--out", work / "ngsim.parquet", "--overwrite"),
+            )
         )
     tracks = src / "tracks.parquet"
     if "inspect-tracks" in commands:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
 from concurrent.futures.process import BrokenProcessPool
 
-from cdstraj_jax.errors import InputError, TrainingDiverged
+from cdstraj_jax.errors import InputError, Terminated, TrainingDiverged
 
 
 def strict_json(obj) -> str:
@@ -51,7 +52,7 @@ def cmd_convert(args):
         value = getattr(args, key)
         if value is not None:
             options[key] = value
-    summary = convert(args.format, args.inputs, args.out, **options)
+    summary = convert(args.format, args.inputs, args.out, overwrite=args.overwrite, **options)
     print(format_summary({"out": args.out, **summary}))
 
 
@@ -206,6 +207,7 @@ def cmd_predict(args):
                 split=args.split,
                 which=args.checkpoint,
                 seed=args.seed,
+                overwrite=args.overwrite,
             )
         )
     )
@@ -222,6 +224,7 @@ def cmd_plot(args):
         num=args.num,
         seed=args.seed,
         which=args.checkpoint,
+        overwrite=args.overwrite,
     ):
         print(path)
 
@@ -245,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("format", choices=FORMATS, help="source format")
     c.add_argument("inputs", nargs="+", metavar="INPUT", help="source files or directories")
     c.add_argument("--out", required=True, help="track table to write (.parquet)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     c.add_argument("--map", help="column mapping for 'tracks', e.g. id=vehicle,x=pos_x,t=time")
     c.add_argument("--units", help="length unit of the source: m or ft")
     c.add_argument("--time-unit", dest="time_unit", help="time unit of the source: s or ms")
@@ -382,24 +386,24 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("predict", help="write a run's predictions for a split to Parquet")
     add_run_args(pr)
     pr.add_argument("--out", required=True, help="predictions file (.parquet)")
+    pr.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     pr.set_defaults(func=cmd_predict)
 
     pl = sub.add_parser("plot", help="scene PNGs of a run's predictions and its training curves")
     add_run_args(pl)
     pl.add_argument("--out", required=True, help="directory for the PNGs")
     pl.add_argument("--num", type=int, default=4, help="scenes to draw")
+    pl.add_argument("--overwrite", action="store_true", help="replace figures in --out")
     pl.set_defaults(func=cmd_plot)
 
     d = sub.add_parser("demo", help="the main job on the bundled data")
     d.add_argument("--workdir", default="runs/demo", help="where outputs go")
-    d.add_argument("--overwrite", action="store_true", help="replace an existing workdir")
+    d.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier demo's outputs in --workdir"
+    )
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
     return p
-
-
-class Terminated(SystemExit):
-    """SIGTERM, raised where the process is so that every temporary output is removed."""
 
 
 def _terminate(signum, frame):
@@ -409,6 +413,9 @@ def _terminate(signum, frame):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # A repair a reader makes (a dropped duplicate row, a speed taken from positions) is one
+    # stderr line in the same form as an error.
+    logging.basicConfig(format=f"cdstraj {args.command}: warning: %(message)s")
     # A terminated command cleans up as an interrupted one does (`train` checkpoints first:
     # it installs its own handler while it trains).
     main_thread = threading.current_thread() is threading.main_thread()

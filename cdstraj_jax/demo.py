@@ -12,7 +12,7 @@ import shutil
 from pathlib import Path
 
 from cdstraj_jax.config import Config, DataConfig, DiffusionConfig, ModelConfig, TrainConfig
-from cdstraj_jax.errors import InputError
+from cdstraj_jax.errors import InputError, Terminated
 
 
 def demo_config() -> Config:
@@ -48,6 +48,37 @@ def demo_config() -> Config:
     )
 
 
+OUTPUTS = ("samples", "train", "results.json", "figures")
+"""What :func:`run_demo` writes in its workdir; ``--overwrite`` removes these and nothing else."""
+
+
+def _remove_demo_outputs(workdir: Path) -> None:
+    """Removes an earlier demo's outputs from ``workdir``, after checking that it holds nothing
+    else (an atomic write's leftover ``.NAME.*.tmp`` counts as the demo's)."""
+    if not workdir.is_dir():
+        raise InputError(workdir, "is not a directory")
+
+    def ours(p: Path) -> bool:
+        if p.name.startswith(".") and p.name.endswith(".tmp"):
+            return p.name[1:].split(".")[0] in {o.split(".")[0] for o in OUTPUTS}
+        return p.name in OUTPUTS
+
+    foreign = sorted(p.name for p in workdir.iterdir() if not ours(p))
+    if (workdir / "train").exists() and not (workdir / "train" / "config.json").exists():
+        foreign.insert(0, "train")
+    if foreign:
+        raise InputError(
+            workdir,
+            f"holds '{foreign[0]}', which is not a demo output; --overwrite replaces only "
+            f"{', '.join(OUTPUTS)}: use another --workdir",
+        )
+    for p in workdir.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
 def run_demo(
     workdir: str | os.PathLike,
     *,
@@ -59,8 +90,14 @@ def run_demo(
 
     Writes ``workdir/samples`` (sample shards), ``workdir/train`` (checkpoints, metrics,
     TensorBoard), ``workdir/results.json`` (the model and CV on the test split) and
-    ``workdir/figures/*.png``.
+    ``workdir/figures/*.png``. An existing ``workdir`` is refused unless ``overwrite``, which
+    removes an earlier demo's :data:`OUTPUTS` and refuses a directory holding anything else.
     """
+    workdir = Path(workdir)
+    if workdir.exists():
+        if not overwrite:
+            raise InputError(workdir, "exists; pass --overwrite to replace it")
+        _remove_demo_outputs(workdir)
     from cdstraj_jax.data.bundled import bundled_tracks_path
     from cdstraj_jax.data.pipeline import format_summary, inspect, make_windows
     from cdstraj_jax.evaluation.evaluate import evaluate_run
@@ -69,11 +106,6 @@ def run_demo(
     from cdstraj_jax.viz import plot_run
 
     cfg = demo_config() if cfg is None else cfg
-    workdir = Path(workdir)
-    if workdir.exists():
-        if not overwrite:
-            raise InputError(workdir, "exists; pass --overwrite to replace it")
-        shutil.rmtree(workdir)
     tracks = bundled_tracks_path()
     print(f"[demo] bundled tracks: {tracks}")
     print(format_summary(inspect(tracks)))
@@ -83,6 +115,8 @@ def run_demo(
     print(format_summary(summary["splits"]))
     run = workdir / "train"
     out = train(cfg, run, samples, progress=progress)
+    if out["status"] == "interrupted":  # train checkpointed and returned: the demo stops too
+        raise Terminated(143) if out.get("signal") == "SIGTERM" else KeyboardInterrupt
     print(f"[demo] trained {out['step']} steps: {run}")
     results = {
         "model": evaluate_run(run, samples, "test"),

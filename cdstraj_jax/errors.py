@@ -35,5 +35,10 @@ def _restore(cls, path, message):
     return error
 
 
+class Terminated(SystemExit):
+    """SIGTERM, raised where the process is so that every temporary output is removed; its
+    code is the shell's 143."""
+
+
 class TrainingDiverged(RuntimeError):
     """A non-finite loss or gradient: training stops, keeping the last good checkpoint."""

@@ -87,6 +87,32 @@ def atomic_dir(dest: str | os.PathLike, *, overwrite: bool = False) -> Iterator[
             shutil.rmtree(tmp)
 
 
+def check_output_file(dest: str | os.PathLike, *, overwrite: bool) -> Path:
+    """Refuses, before any work, a file output that may not or cannot be written.
+
+    Args:
+        dest: the file a command will write.
+        overwrite: whether an existing ``dest`` may be replaced.
+
+    Raises:
+        InputError: ``dest`` is a directory, exists without ``overwrite``, or its nearest
+            existing ancestor is not a writable directory.
+    """
+    from cdstraj_jax.errors import InputError
+
+    dest = Path(dest)
+    if dest.is_dir():
+        raise InputError(dest, "is a directory; --out names a file")
+    if dest.exists() and not overwrite:
+        raise InputError(dest, "exists; pass --overwrite to replace it")
+    parent = dest.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(dest, f"cannot write here ({parent} is not a writable directory)")
+    return dest
+
+
 def write_json(dest: str | os.PathLike, obj, *, overwrite: bool = True) -> None:
     """Writes ``obj`` as indented JSON, atomically."""
     with atomic_path(dest, overwrite=overwrite) as tmp:

@@ -295,9 +295,13 @@ def plot_run(
     num: int = 4,
     seed: int = 0,
     which: str = "best",
+    overwrite: bool = False,
 ) -> list[str]:
     """Scene PNGs of a run's predictions on ``num`` samples of ``split``, and its training
     curves; returns the written paths.
+
+    A directory ``out_dir`` that already holds PNGs is refused unless ``overwrite``, in which
+    case the figures of the same names are replaced (others are left).
 
     ``workdir`` may be a sequence of runs, drawn as one ensemble: its pooled mixture's modes
     (the six most probable named, each with its member), the mean point it is scored at,
@@ -313,6 +317,8 @@ def plot_run(
     from cdstraj_jax.models import cdstraj as model
 
     out_dir = Path(out_dir)
+    if not overwrite and out_dir.is_dir() and any(out_dir.glob("*.png")):
+        raise InputError(out_dir, "holds figures already; pass --overwrite to replace them")
     ds = SampleDataset(data_dir)
     # samples windowed for another model would be drawn under the wrong time axis, or fail
     # deep inside the network: refused up front, as evaluate and predict refuse them

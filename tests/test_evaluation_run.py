@@ -123,6 +123,37 @@ def test_plot_writes_pngs(run, capsys, tmp_path):
         assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+def test_outputs_honour_the_umask_and_need_overwrite_to_be_replaced(run, capsys, tmp_path):
+    pytest.importorskip("matplotlib")
+    import os
+
+    data = ["--workdir", str(run / "run"), "--data", str(run / "samples")]
+    umask = 0o027
+    old = os.umask(umask)
+    try:
+        pred, fig = tmp_path / "p.parquet", tmp_path / "fig"
+        assert main(["predict", *data, "--out", str(pred)]) == 0
+        assert main(["plot", *data, "--out", str(fig), "--num", "1"]) == 0
+        made = [pred, *fig.iterdir()]
+        assert len(made) == 3
+        for path in made:
+            assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path
+        assert fig.stat().st_mode & 0o777 == 0o777 & ~umask
+        # a second run refuses to replace them without --overwrite, and replaces them with it
+        capsys.readouterr()
+        assert main(["predict", *data, "--out", str(pred)]) == 2
+        assert main(["plot", *data, "--out", str(fig), "--num", "1"]) == 2
+        assert "--overwrite" in capsys.readouterr().err
+        assert main(["predict", *data, "--out", str(pred), "--overwrite"]) == 0
+        assert main(["plot", *data, "--out", str(fig), "--num", "1", "--overwrite"]) == 0
+    finally:
+        os.umask(old)
+    # the run itself (config.json, metrics, orbax checkpoints) under the umask it was made in
+    for path in (run / "run").rglob("*"):
+        want = (0o777 if path.is_dir() else 0o666) & ~old
+        assert path.stat().st_mode & 0o777 == want, path
+
+
 @pytest.mark.parametrize("command", ["evaluate", "predict", "plot"])
 def test_samples_windowed_for_another_model_are_refused(command, run, capsys, tmp_path):
     if command == "plot":

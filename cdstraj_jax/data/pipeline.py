@@ -13,15 +13,19 @@ from cdstraj_jax.data.formats.ngsim import METADATA_KEY as DUPLICATES_KEY
 from cdstraj_jax.data.schema import merge_track_summaries, partial_track_summary
 from cdstraj_jax.data.track_store import TrackWriter, summarize_track_file
 from cdstraj_jax.errors import InputError
+from cdstraj_jax.io import check_output_file
 
 
-def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
+def convert(
+    fmt: str, inputs, out: str | os.PathLike, *, overwrite: bool = False, **options
+) -> dict:
     """Reads ``inputs`` with the ``fmt`` reader and writes the track table to ``out``.
 
     Args:
         fmt: one of :data:`cdstraj_jax.data.formats.FORMATS`.
         inputs: source files (or directories, where the reader accepts them).
         out: the Parquet track table to write (atomically).
+        overwrite: replace an existing ``out`` (else it is refused before any reading).
         **options: reader options (``mapping``, ``units``, ``hz``, ``net``, ``workers`` ...);
             ``None`` values are ignored.
 
@@ -40,6 +44,7 @@ def convert(fmt: str, inputs, out: str | os.PathLike, **options) -> dict:
         if unknown:
             flags = ", ".join("--" + k.replace("_", "-") for k in unknown)
             raise InputError(None, f"option(s) {flags} do not apply to format '{fmt}'")
+    check_output_file(out, overwrite=overwrite)
     for p in inputs:
         if not os.path.exists(p):
             raise InputError(p, "no such file or directory")

@@ -65,10 +65,16 @@ TRACK_COLUMNS = tuple(TRACK_SCHEMA.names)
 AGENT_TYPES = ("car", "truck", "bus", "motorcycle", "bicycle", "pedestrian", "unknown")
 _FLOAT_COLUMNS = ("t", "x", "y", "vx", "vy", "heading", "length", "width")
 
-# Plausibility bounds that catch a table in feet (or another unit) passed off as metres.
+# Plausibility bounds that catch a table in feet (or another unit) passed off as metres, or
+# metres read as feet. Real road traffic in metres (measured: NGSIM US-101, Lankershim and
+# Peachtree, the SUMO freeways) has a 99th-percentile speed of 15-35 m/s; in feet it is 49-112.
 _MAX_MEDIAN_WIDTH_M = 3.2
 _MAX_MEDIAN_LENGTH_M = 20.0
+_MIN_MEDIAN_VEHICLE_WIDTH_M = 1.0
+_MIN_MEDIAN_VEHICLE_LENGTH_M = 2.5
+_VEHICLE_TYPES = ("car", "truck", "bus", "unknown")
 _MAX_SPEED_M_S = 90.0
+_MAX_P99_SPEED_M_S = 50.0
 
 
 def make_track_table(columns: dict, *, source: str | os.PathLike | None = None) -> pa.Table:
@@ -236,14 +242,36 @@ def validate_tracks(
 
 
 def _check_units(table: pa.Table, source, row_offset: int = 0) -> None:
-    width = float(np.median(table.column("width").to_numpy()))
-    length = float(np.median(table.column("length").to_numpy()))
+    """Refuses sizes and speeds that are implausible for road traffic in metres.
+
+    Sizes: a median width over 3.2 m or length over 20 m (feet); a median car, truck, bus or
+    agent of unknown type narrower than 1 m or shorter than 2.5 m (metres read as feet).
+    Speeds: any over 90 m/s, or a 99th percentile over 50 m/s (180 km/h; feet or km/h). A
+    table whose sizes are the defaults and whose traffic is slow can still be in feet: the
+    source's units are the user's declaration (``--units``).
+    """
+    width_col = table.column("width").to_numpy()
+    length_col = table.column("length").to_numpy()
+    width, length = float(np.median(width_col)), float(np.median(length_col))
     if width > _MAX_MEDIAN_WIDTH_M or length > _MAX_MEDIAN_LENGTH_M:
         raise InputError(
             source,
             f"column 'width'/'length': median {width:.2f} x {length:.2f} is implausible in "
             "metres (feet? NGSIM files are in feet: use the 'ngsim' reader or --units ft)",
         )
+    vehicle = pc.is_in(table.column("agent_type"), pa.array(_VEHICLE_TYPES)).to_numpy(
+        zero_copy_only=False
+    )
+    if vehicle.any():
+        v_length = float(np.median(length_col[vehicle]))
+        v_width = float(np.median(width_col[vehicle]))
+        if v_length < _MIN_MEDIAN_VEHICLE_LENGTH_M or v_width < _MIN_MEDIAN_VEHICLE_WIDTH_M:
+            raise InputError(
+                source,
+                f"column 'width'/'length': median vehicle {v_width:.2f} x {v_length:.2f} m is "
+                "implausibly small (metres read as feet? then drop --units ft; pedestrians or "
+                "bicycles? give their agent_type)",
+            )
     speed = np.hypot(table.column("vx").to_numpy(), table.column("vy").to_numpy())
     if speed.max() > _MAX_SPEED_M_S:
         row = int(np.argmax(speed))
@@ -251,6 +279,14 @@ def _check_units(table: pa.Table, source, row_offset: int = 0) -> None:
             source,
             f"column 'vx'/'vy' row {row + row_offset}: speed {speed[row]:.1f} m/s exceeds "
             f"{_MAX_SPEED_M_S} m/s (wrong units?)",
+        )
+    p99 = float(np.percentile(speed, 99))
+    if p99 > _MAX_P99_SPEED_M_S:
+        raise InputError(
+            source,
+            f"column 'vx'/'vy': 99th-percentile speed {p99:.1f} m/s ({p99 * 3.6:.0f} km/h) is "
+            "implausible for road traffic in metres (feet? use the 'ngsim' reader or --units "
+            "ft)",
         )
 
 

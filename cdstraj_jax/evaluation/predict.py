@@ -33,7 +33,7 @@ from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.windows import to_scene
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn, predicted_batches
-from cdstraj_jax.io import atomic_path
+from cdstraj_jax.io import atomic_path, check_output_file
 
 TABLE = "predictions"
 """The ``cdstraj.table`` schema metadata of a predictions file."""
@@ -87,6 +87,7 @@ def predict_run(
     seed: int = 0,
     batch_size: int | None = None,
     num_samples: int | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Writes ``out`` (Parquet, atomically); returns ``{"rows", "out", "modes"}``.
 
@@ -95,7 +96,9 @@ def predict_run(
             (module docstring).
         seed: batch ``i`` is predicted with ``fold_in(key(seed), i)``, as ``cdstraj evaluate``
             predicts it, so the rows are the predictions it scores.
+        overwrite: replace an existing ``out`` (else it is refused before any work).
     """
+    check_output_file(out, overwrite=overwrite)
     ds = SampleDataset(data_dir)
     cfg, params, step = load_predictor(workdir, which=which, data=ds)
     ensemble = isinstance(params, ens.Ensemble)

@@ -19,15 +19,19 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import multiprocessing
 import os
+import xml.etree.ElementTree as ET
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pyarrow as pa
 
-from cdstraj_jax.data.schema import concat_tracks, make_track_table
+from cdstraj_jax.data.schema import concat_tracks, make_track_table, velocity_from_positions
 from cdstraj_jax.errors import InputError
+
+log = logging.getLogger(__name__)
 
 _TYPE_MAP = {
     "car": "car",
@@ -104,6 +108,26 @@ def assign_lanes(lanelet_network, x, y, heading) -> np.ndarray:
     return lane
 
 
+def initial_states_without(path: str) -> dict[str, set[int]]:
+    """The obstacles whose ``initialState`` lacks ``velocity`` or ``orientation``.
+
+    commonroad-io fills both with 0 (``InitialState.fill_with_defaults``), so only the XML can
+    tell a missing value from a vehicle standing still facing east.
+
+    Returns:
+        ``{"velocity": ids, "orientation": ids}``.
+    """
+    missing = {"velocity": set(), "orientation": set()}
+    for el in ET.parse(path).getroot().iter():
+        initial = el.find("initialState")
+        if initial is None or el.get("id") is None:
+            continue
+        for name, ids in missing.items():
+            if initial.find(name) is None:
+                ids.add(int(el.get("id")))
+    return missing
+
+
 def read_file(path: str) -> pa.Table:
     """Reads one CommonRoad scenario file into a track table."""
     reader_cls = _import_reader()
@@ -120,6 +144,7 @@ def read_file(path: str) -> pa.Table:
     except Exception as e:  # noqa: BLE001 - any parse failure of the source file
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise InputError(path, f"not a readable CommonRoad scenario ({msg})") from None
+    missing = initial_states_without(path)
     dt = float(scenario.dt)
     if not np.isfinite(dt) or dt <= 0:
         raise InputError(path, f"attribute 'timeStepSize': value {dt} is not > 0")
@@ -151,15 +176,38 @@ def read_file(path: str) -> pa.Table:
     if not types:
         raise InputError(path, "scenario has no dynamic obstacles")
     c = {k: np.concatenate(v) for k, v in cols.items()}
+    first = np.r_[True, c["agent_id"][1:] != c["agent_id"][:-1]]
     for name, key in (("velocity", "v"), ("orientation", "heading")):
-        bad = ~np.isfinite(c[key])
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        c[key][first & np.isin(c["agent_id"], list(missing[name]))] = np.nan
+    bad = ~np.isfinite(c["heading"])
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            path,
+            f"obstacle {c['agent_id'][i]} time_step {c['frame'][i]}: state has no finite "
+            "'orientation'",
+        )
+    # A state may omit its velocity (the schema makes it optional): its speed is the one its
+    # positions give, and the repair is reported.
+    no_speed = ~np.isfinite(c["v"])
+    if no_speed.any():
+        vx, vy = velocity_from_positions(c["frame"] * dt, c["x"], c["y"], c["agent_id"])
+        alone = no_speed & first & np.r_[c["agent_id"][1:] != c["agent_id"][:-1], True]
+        if alone.any():
+            i = int(np.flatnonzero(alone)[0])
             raise InputError(
                 path,
                 f"obstacle {c['agent_id'][i]} time_step {c['frame'][i]}: state has no finite "
-                f"'{name}'",
+                "'velocity' and the obstacle has no other state to take it from",
             )
+        c["v"][no_speed] = np.hypot(vx, vy)[no_speed]
+        log.warning(
+            "%s: %d state(s) of %d obstacle(s) have no 'velocity'; the speed is taken from "
+            "their positions",
+            path,
+            int(no_speed.sum()),
+            len(np.unique(c["agent_id"][no_speed])),
+        )
     lane = assign_lanes(scenario.lanelet_network, c["x"], c["y"], c["heading"])
     return make_track_table(
         {

@@ -151,7 +151,7 @@ def _markings(text, path, column, locate) -> np.ndarray:
 def _read_recording(files: dict[str, str], min_heading_speed: float) -> pa.Table:
     rec_path, meta_path, tracks_path = files["recordingMeta"], files["tracksMeta"], files["tracks"]
 
-    names = header_names(first_line(rec_path)[0], ",")
+    names = header_names(first_line(rec_path)[0], ",", rec_path)
     _require(rec_path, names, RECORDING_COLUMNS)
     rec, rec_loc = read_csv(
         rec_path,
@@ -168,7 +168,7 @@ def _read_recording(files: dict[str, str], min_heading_speed: float) -> pa.Table
     )
     n_upper, n_lower = len(upper) - 1, len(lower) - 1
 
-    names = header_names(first_line(meta_path)[0], ",")
+    names = header_names(first_line(meta_path)[0], ",", meta_path)
     _require(meta_path, names, META_COLUMNS)
     meta, meta_loc = read_csv(
         meta_path,
@@ -210,7 +210,7 @@ def _read_recording(files: dict[str, str], min_heading_speed: float) -> pa.Table
             meta_path, meta_loc, a, b, f"column 'id': vehicle {meta_id[a]:g} listed twice"
         )
 
-    names = header_names(first_line(tracks_path)[0], ",")
+    names = header_names(first_line(tracks_path)[0], ",", tracks_path)
     _require(tracks_path, names, TRACK_COLUMNS)
     tracks, loc = read_csv(tracks_path, numeric=list(TRACK_COLUMNS), columns=list(TRACK_COLUMNS))
 

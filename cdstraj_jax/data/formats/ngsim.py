@@ -69,6 +69,7 @@ import pyarrow.compute as pc
 from cdstraj_jax.data.formats.tracks import (
     FEET,
     RowLocator,
+    check_final_line,
     check_option,
     duplicate_error,
     first_line,
@@ -154,7 +155,7 @@ def _load(path: str) -> _Raw:
         raise InputError(path, "no such file")
     line, skipped = first_line(path)
     comma = "," in line
-    tokens = header_names(line, ",") if comma else line.split()
+    tokens = header_names(line, ",", path) if comma else line.split()
     header = not is_number(tokens[0])
     names = tokens if header else list(COLUMNS)
     if not header and len(tokens) != len(COLUMNS):
@@ -201,6 +202,7 @@ def _load(path: str) -> _Raw:
         raise InputError(
             path, f"line {locate.line(0)}: {arr.shape[1]} fields, expected {len(names)}"
         )
+    check_final_line(path, delimiter=None)
     index = {n: j for j, n in enumerate(names)}
 
     def get(c):

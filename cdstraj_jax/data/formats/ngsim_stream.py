@@ -23,6 +23,7 @@ import pyarrow as pa
 from cdstraj_jax.data.formats import ngsim
 from cdstraj_jax.data.formats.tracks import (
     RowLocator,
+    check_final_line,
     first_line,
     is_number,
 )
@@ -118,6 +119,7 @@ def read_pieces(
     if whole:
         yield ngsim.read([path], **options)
     else:
+        check_final_line(path, delimiter=None)
         yield from _stream(path, names, skipped + int(header), options, block_bytes)
 
 

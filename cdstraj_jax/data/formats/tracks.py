@@ -216,6 +216,9 @@ def first_line(path, limit: int = 1 << 16) -> tuple[str, int]:
         raise InputError(path, f"cannot read file ({e.strerror or e})") from None
     if head.startswith(b"\xef\xbb\xbf"):
         head = head[3:]
+    nul = head.find(b"\x00")
+    if nul >= 0:
+        raise InputError(path, f"not a text file (a NUL byte at offset {nul}: binary?)")
     skipped = 0
     for raw in head.split(b"\n"):
         text = raw.decode("utf-8", "replace").strip()
@@ -225,9 +228,57 @@ def first_line(path, limit: int = 1 << 16) -> tuple[str, int]:
     raise InputError(path, "file is empty")
 
 
-def header_names(line: str, delimiter: str) -> list[str]:
-    """Splits a header line into trimmed column names (handles quotes)."""
-    return [name.strip() for name in next(csv.reader(io.StringIO(line), delimiter=delimiter))]
+def header_names(line: str, delimiter: str, path=None) -> list[str]:
+    """Splits a header line into trimmed column names (handles quotes).
+
+    Raises:
+        InputError: the line is not a delimited header (naming ``path``).
+    """
+    try:
+        fields = next(csv.reader(io.StringIO(line), delimiter=delimiter))
+    except csv.Error as e:
+        raise InputError(path, f"first line: not a readable header row ({e})") from None
+    return [name.strip() for name in fields]
+
+
+def check_final_line(path, *, delimiter: str | None = ",") -> None:
+    """Refuses a delimited file cut inside its last row; warns of any file without a final
+    newline.
+
+    A file copied or downloaded only in part ends in the middle of a line. Cut just after a
+    delimiter, its last row would read as complete with an empty (so defaulted) last field:
+    that is refused. Cut inside a number it cannot be told from a complete row: it is kept,
+    with a warning.
+
+    Args:
+        path: the text file.
+        delimiter: the field separator, or None for a whitespace-separated file.
+
+    Raises:
+        InputError: the last line has no newline and its last field is empty.
+    """
+    with open(path, "rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        f.seek(max(0, size - (1 << 16)))
+        tail = f.read()
+    if not tail or tail.endswith(b"\n"):
+        return
+    last = tail[tail.rfind(b"\n") + 1 :].decode("utf-8", "replace")
+    if not last.strip():
+        return
+    with open(path, "rb") as f:
+        line = 1 + sum(block.count(b"\n") for block in iter(lambda: f.read(1 << 20), b""))
+    if delimiter is not None and not last.rstrip("\r").split(delimiter)[-1].strip():
+        raise InputError(
+            path,
+            f"line {line}: the file ends inside this row (no final newline, its last field "
+            "empty): truncated?",
+        )
+    log.warning(
+        "%s: line %d: the file has no final newline; its last row is kept as it reads (truncated?)",
+        path,
+        line,
+    )
 
 
 def is_number(text: str) -> bool:
@@ -283,6 +334,7 @@ def read_csv(
         raise AssertionError("unreachable") from e
     if table.num_rows == 0:
         raise InputError(path, "no data rows (the file has only a header)")
+    check_final_line(path, delimiter=delimiter)
     return table, locate
 
 
@@ -610,7 +662,7 @@ def _load(path: str, mapping: dict, delimiter):
     else:
         line, _ = first_line(path)
         delimiter = delimiter or _detect_delimiter(line)
-        names = header_names(line, delimiter)
+        names = header_names(line, delimiter, path)
     resolved = _resolve(path, names, mapping)
     wanted = list(dict.fromkeys(resolved.values()))
     if is_parquet:
