@@ -552,3 +552,25 @@ def test_a_bare_or_broken_run_is_one_line_and_left_as_it_was(run, tmp_path):
             f.write_bytes(f.read_bytes()[:100])
     with pytest.raises(InputError, match="checkpoint is unreadable"):
         load_run(broken)
+
+
+def test_the_readme_python_blocks_run_as_written(run, tmp_path, monkeypatch, capsys):
+    """Every ```python block of README.md, in order, in one namespace; the trained run stands
+    where `cdstraj demo` leaves its run."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 3
+    demo = tmp_path / "runs" / "demo"
+    demo.mkdir(parents=True)
+    (demo / "samples").symlink_to(run / "samples")
+    (demo / "train").symlink_to(run / "run")
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "(20, 256, 25, 2)" in out and "(64, 6, 25, 2) (64, 6)" in out
+    assert namespace["out"].mu.shape == (64, 6, 25, 2)
