@@ -12,6 +12,16 @@ from concurrent.futures.process import BrokenProcessPool
 from cdstraj_jax.errors import InputError, Terminated, TrainingDiverged
 
 
+def _show(args, summary: dict) -> None:
+    """A command's summary: readable, or one strict JSON object with ``--json``."""
+    if getattr(args, "json", False):
+        print(strict_json(summary))
+    else:
+        from cdstraj_jax.data.pipeline import format_summary
+
+        print(format_summary(summary))
+
+
 def strict_json(obj) -> str:
     """JSON that any parser reads: a NaN or infinite number (a diverged model's RMSE) is
     written as null, never as the bare NaN token."""
@@ -41,7 +51,7 @@ def _parse_options(pairs):
 
 
 def cmd_convert(args):
-    from cdstraj_jax.data.pipeline import convert, format_summary
+    from cdstraj_jax.data.pipeline import convert
 
     options = _parse_options(args.option)
     if args.map:
@@ -53,11 +63,11 @@ def cmd_convert(args):
         if value is not None:
             options[key] = value
     summary = convert(args.format, args.inputs, args.out, overwrite=args.overwrite, **options)
-    print(format_summary({"out": args.out, **summary}))
+    _show(args, {"out": args.out, **summary})
 
 
 def cmd_windows(args):
-    from cdstraj_jax.data.pipeline import format_summary, make_windows
+    from cdstraj_jax.data.pipeline import make_windows
 
     summary = make_windows(
         args.tracks,
@@ -66,13 +76,13 @@ def cmd_windows(args):
         overwrite=args.overwrite,
         workers=args.workers,
     )
-    print(format_summary(summary))
+    _show(args, summary)
 
 
 def cmd_inspect(args):
-    from cdstraj_jax.data.pipeline import format_summary, inspect
+    from cdstraj_jax.data.pipeline import inspect
 
-    print(format_summary(inspect(args.path)))
+    _show(args, inspect(args.path))
 
 
 def cmd_simulate(args):
@@ -81,9 +91,7 @@ def cmd_simulate(args):
     sim = load_sim_config(args.config, args.set or [], seed=args.seed, duration_s=args.duration)
     seeds = tuple(args.seeds) if args.seeds else None
     summary = simulate_tracks(args.out, sim, overwrite=args.overwrite, seeds=seeds)
-    from cdstraj_jax.data.pipeline import format_summary
-
-    print(format_summary(summary))
+    _show(args, summary)
 
 
 def _load_config(args):
@@ -102,7 +110,6 @@ def cmd_train(args):
         from cdstraj_jax.training.distributed import initialize
 
         initialize(*distributed)
-    from cdstraj_jax.data.pipeline import format_summary
     from cdstraj_jax.training.loop import train
 
     cfg = _load_config(args)
@@ -110,7 +117,7 @@ def cmd_train(args):
     if not data:
         raise InputError(None, "no samples: pass --data DIR or set train.data_dir")
     summary = train(cfg, args.workdir, data, resume=args.resume, progress=not args.no_progress)
-    print(format_summary(summary))
+    _show(args, summary)
     if summary["status"] == "interrupted":
         print(f"interrupted at step {summary['step']}; continue with --resume", file=sys.stderr)
         if summary.get("signal"):  # 130 for SIGINT, 143 for SIGTERM, as a shell reports them
@@ -167,12 +174,7 @@ def cmd_evaluate(args):
         baseline=args.baseline,
         **_prediction_kwargs(args),
     )
-    if args.json:
-        print(strict_json(result))
-    else:
-        from cdstraj_jax.data.pipeline import format_summary
-
-        print(format_summary(result))
+    _show(args, result)
 
 
 def cmd_compare(args):
@@ -195,22 +197,18 @@ def cmd_compare(args):
 
 
 def cmd_predict(args):
-    from cdstraj_jax.data.pipeline import format_summary
     from cdstraj_jax.evaluation.predict import predict_run
 
-    print(
-        format_summary(
-            predict_run(
-                _run_or_ensemble(args),
-                args.data,
-                args.out,
-                split=args.split,
-                which=args.checkpoint,
-                seed=args.seed,
-                overwrite=args.overwrite,
-            )
-        )
+    summary = predict_run(
+        _run_or_ensemble(args),
+        args.data,
+        args.out,
+        split=args.split,
+        which=args.checkpoint,
+        seed=args.seed,
+        overwrite=args.overwrite,
     )
+    _show(args, summary)
 
 
 def cmd_plot(args):
@@ -235,13 +233,28 @@ def cmd_demo(args):
     run_demo(args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
 
 
+class _Help(argparse.HelpFormatter):
+    """Help that ends every option's text with its default, where it has one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or "default:" in text or default is None or default is False:
+            return text
+        if action.default is argparse.SUPPRESS or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from cdstraj_jax import __version__
     from cdstraj_jax.data.formats import FORMATS
 
     p = argparse.ArgumentParser(
         prog="cdstraj",
         description="CDSTraj in JAX: trajectory data pipeline, training and evaluation.",
     )
+    p.add_argument("--version", action="version", version=f"cdstraj-jax {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     c = sub.add_parser("convert", help="source files -> Parquet track table (metres, seconds)")
@@ -279,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
         "inspect",
         help="summarise a track table, a sample directory, a training run or a predictions file",
     )
-    i.add_argument("path")
+    i.add_argument("path", help="a track table, sample directory, run workdir or predictions")
     i.set_defaults(func=cmd_inspect)
 
     s = sub.add_parser("simulate", help="SUMO highway simulation -> track table (extra 'sim')")
@@ -302,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="recorded seconds per scene after the warm-up (default: the config's, else 600)",
     )
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     s.set_defaults(func=cmd_simulate)
 
     t = sub.add_parser("train", help="train a model on sample shards (two stages: MSE, NLL)")
@@ -341,8 +354,12 @@ def build_parser() -> argparse.ArgumentParser:
                 "instead of --workdir",
             )
         q.add_argument("--data", required=data_required, help="sample directory")
-        q.add_argument("--split", default="test", choices=("train", "val", "test"))
-        q.add_argument("--checkpoint", default="best", choices=("best", "last"))
+        q.add_argument(
+            "--split", default="test", choices=("train", "val", "test"), help="split to score"
+        )
+        q.add_argument(
+            "--checkpoint", default="best", choices=("best", "last"), help="checkpoint of the run"
+        )
         q.add_argument("--seed", type=int, default=0, help="seed of the diffusion sampling")
 
     e = sub.add_parser("evaluate", help="RMSE at 1-5 s, NLL, ADE/FDE, minADE/FDE on a split")
@@ -403,6 +420,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
+
+    for command, parser in sub.choices.items():
+        parser.formatter_class = _Help
+        if command in ("convert", "windows", "inspect", "simulate", "train", "predict"):
+            parser.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
 

@@ -116,6 +116,7 @@ def train_command(cfg_file, workdir, data, *extra) -> list[str]:
         "--data",
         str(data),
         "--no-progress",
+        "--json",
         *extra,
     ]
 

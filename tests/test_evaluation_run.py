@@ -92,7 +92,7 @@ def test_predict_writes_both_frames(run, capsys, tmp_path):
     np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-5)
     # inspect names it a predictions file, not a track table to convert
     capsys.readouterr()
-    assert main(["inspect", str(out)]) == 0
+    assert main(["inspect", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["table"] == "predictions" and summary["rows"] == n and summary["modes"] == 6
     assert summary["split"] == "test" and summary["columns"]["mu"] == [6, 25, 2]
@@ -481,7 +481,7 @@ def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path, monkeypatch):
     )
     np.testing.assert_allclose(col("point_scene", 25, 2), expect, atol=1e-3)
     capsys.readouterr()
-    assert main(["inspect", str(out)]) == 0
+    assert main(["inspect", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["ensemble"] == [r0, r1] and summary["modes"] == 12 and summary["rows"] == n
     assert summary["columns"]["point"] == [25, 2] and len(summary["checkpoint_step"]) == 2

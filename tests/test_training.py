@@ -251,6 +251,7 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path, samples):
             "--data",
             samples,
             "--no-progress",
+            "--json",
         ],
         cwd=REPO,
         stdout=subprocess.PIPE,
@@ -335,7 +336,7 @@ def test_early_stopping_patience_counts_within_a_stage(
     assert out["status"] == ("done" if per_stage else "early_stopped")
     assert out["best"]["val_rmse_mean_m"] == 1.0  # the MSE-stage checkpoint stays the best
     # `cdstraj inspect WORKDIR` reads the same history back.
-    assert main(["inspect", str(tmp_path / "r")]) == 0
+    assert main(["inspect", str(tmp_path / "r"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["epochs_run"] == epochs_run and summary["planned_epochs"] == 4
     assert summary["stopped_early"] is (not per_stage)

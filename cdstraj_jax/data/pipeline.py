@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect as _inspect
-import json
 import os
 
 from cdstraj_jax.config import DataConfig
@@ -111,5 +110,44 @@ def inspect(path: str | os.PathLike) -> dict:
 
 
 def format_summary(summary: dict) -> str:
-    """Human-readable JSON for the terminal."""
-    return json.dumps(summary, indent=2, sort_keys=False)
+    """A summary for the terminal: one ``key: value`` line per leaf, nested keys indented,
+    numbers rounded to what a reader compares (``--json`` prints the exact values)."""
+    return "\n".join(_summary_lines(summary, 0))
+
+
+def _format_value(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return f"{v:,}"
+    if isinstance(v, float):
+        if v != v or v in (float("inf"), float("-inf")):
+            return str(v)
+        if v != 0 and (abs(v) >= 1e6 or abs(v) < 1e-3):
+            return f"{v:.3e}"
+        if abs(v) >= 1000:
+            return f"{v:,.1f}"
+        return f"{v:.4g}"
+    if isinstance(v, list | tuple):
+        return ", ".join(_format_value(x) for x in v) if v else "(none)"
+    return str(v)
+
+
+def _summary_lines(obj, depth: int) -> list[str]:
+    pad = "  " * depth
+    lines = []
+    for key, value in obj.items():
+        if isinstance(value, dict) and value:
+            lines.append(f"{pad}{key}:")
+            lines += _summary_lines(value, depth + 1)
+        elif isinstance(value, list | tuple) and value and isinstance(value[0], dict):
+            lines.append(f"{pad}{key}:")
+            for item in value:
+                sub = _summary_lines(item, depth + 2)
+                lines.append(f"{pad}  - {sub[0].strip()}")
+                lines += sub[1:]
+        else:
+            lines.append(f"{pad}{key}: {_format_value(value)}")
+    return lines

@@ -279,7 +279,15 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDat
     workdir = Path(workdir)
     cfg_path = workdir / "config.json"
     if not cfg_path.exists():
-        raise InputError(workdir, "not a training workdir (no config.json)")
+        runs = (
+            sorted(p.parent for p in workdir.glob("*/config.json"))[:3] if workdir.is_dir() else []
+        )
+        hint = f"; its run is {runs[0]}" if len(runs) == 1 else ""
+        if len(runs) > 1:
+            hint = f"; it holds runs: {', '.join(map(str, runs))}"
+        if (workdir / "results.json").exists() and (workdir / "train").is_dir():
+            hint = f" but a demo directory{hint}"
+        raise InputError(workdir, f"not a training workdir (no config.json){hint}")
     try:
         cfg = from_dict(json.loads(cfg_path.read_text()))
     except (json.JSONDecodeError, TypeError, ValueError) as e:
