@@ -119,21 +119,58 @@ def run_demo(
         raise Terminated(143) if out.get("signal") == "SIGTERM" else KeyboardInterrupt
     print(f"[demo] trained {out['step']} steps: {run}")
     results = {
-        "model": evaluate_run(run, samples, "test"),
+        "model": evaluate_run(run, samples, "test", progress=progress),
         "cv": evaluate_run(run, samples, "test", baseline="cv"),
+        "val": evaluate_run(run, samples, "val", progress=progress),
     }
     write_json(workdir / "results.json", results)
-    print("[demo] RMSE on the test split (m):")
-    print(f"{'':>8}" + "".join(f"{h:>8}" for h in results["cv"]["rmse_m"]))
-    for name in ("model", "cv"):
-        row = results[name]["rmse_m"]
-        print(f"{name:>8}" + "".join(f"{v:8.2f}" for v in row.values()))
     figures = []
+    print("[demo] plotting 4 test scenes and the training curves ...", flush=True)
     try:
         figures = plot_run(run, samples, workdir / "figures", split="test", num=4)
     except InputError as e:  # matplotlib missing: everything else is done
         print(f"[demo] no figures: {e}")
-    print(f"[demo] results: {workdir / 'results.json'}")
-    for f in figures:
-        print(f"[demo] figure: {f}")
+    print(report(results, summary["splits"], workdir, figures))
     return results
+
+
+def report(results: dict, splits: dict, workdir: Path, figures: list[str]) -> str:
+    """The demo's closing summary: the RMSE table with the gain over constant velocity, the
+    maneuver accuracies beside the majority class's share, and where the outputs are.
+
+    Args:
+        results: ``{"model", "cv", "val"}`` results of :func:`evaluate_run` (test, test, val).
+        splits: the sample directory's split summary (class counts per split).
+    """
+    model, cv = results["model"]["rmse_m"], results["cv"]["rmse_m"]
+    n = results["model"]["samples"]
+    lines = [f"[demo] RMSE on the test split (m), {n} windows:"]
+    lines.append(f"{'':>10}" + "".join(f"{h:>8}" for h in cv))
+    for name, row in (("model", model), ("CV", cv)):
+        lines.append(f"{name:>10}" + "".join(f"{v:8.2f}" for v in row.values()))
+    gains = {h: 100.0 * (1.0 - model[h] / cv[h]) for h in cv}
+    lines.append(f"{'gain':>10}" + "".join(f"{g:7.1f}%" for g in gains.values()))
+    if gains["5s"] < 10.0:
+        lines.append(
+            f"[demo] the model is {gains['5s']:.1f} % better than CV at 5 s: a small margin on "
+            "a small test split"
+            if gains["5s"] > 0
+            else f"[demo] the model is {-gains['5s']:.1f} % worse than CV at 5 s"
+        )
+    val = results["val"]
+    for key, classes in (("lat", "lat_maneuver"), ("lon", "lon_maneuver")):
+        counts = splits["val"][classes]
+        total = max(sum(counts.values()), 1)
+        majority, count = max(counts.items(), key=lambda kv: kv[1])
+        acc = val.get(f"{key}_accuracy")
+        verdict = "" if acc is None else (" (no better)" if acc <= count / total else "")
+        acc_text = "-" if acc is None else f"{acc:.3f}"
+        lines.append(
+            f"[demo] {'lateral' if key == 'lat' else 'longitudinal'} maneuver accuracy on "
+            f"validation {acc_text}, majority class '{majority}' {count / total:.3f}{verdict}"
+        )
+    lines.append(f"[demo] results: {workdir / 'results.json'}")
+    if figures:
+        lines.append(f"[demo] figures: {Path(figures[0]).parent} ({len(figures)} PNGs)")
+        lines.append(f"[demo] look at them: xdg-open {figures[0]}")
+    return "\n".join(lines)

@@ -90,16 +90,46 @@ def plot_scene(
     nh, nhm = sample["nbr_hist"], np.asarray(sample["nbr_hist_mask"], bool)
     nf, nfm = sample["nbr_fut"], np.asarray(sample["nbr_fut_mask"], bool)
     present = nhm[:, -1]
+    labelled: set[str] = set()
+
+    def once(label: str) -> str | None:
+        """Each layer is named in the legend by its first line only."""
+        if label in labelled:
+            return None
+        labelled.add(label)
+        return label
+
     for i in np.flatnonzero(present):
-        ax.plot(*nh[i][nhm[i]].T, color="0.45", lw=1.2)
+        ax.plot(
+            *nh[i][nhm[i]].T, color="0.45", lw=1.2, label=once("neighbours: history, box at t0")
+        )
         ax.add_patch(plt.Rectangle(nh[i, -1] - [2.25, 0.9], 4.5, 1.8, color="0.6", alpha=0.6))
         if nfm[i].any():
-            ax.plot(*nf[i][nfm[i]].T, color="0.45", lw=1.0, ls="--")
+            ax.plot(
+                *nf[i][nfm[i]].T,
+                color="0.45",
+                lw=1.0,
+                ls="--",
+                label=once("neighbours: true future"),
+            )
         if nbr_samples is not None:
-            for k in range(nbr_samples.shape[1]):
-                ax.plot(*nbr_samples[i, k].T, color="tab:cyan", lw=0.5, alpha=0.35)
+            k_units = nbr_samples.shape[1]
+            for k in range(k_units):
+                ax.plot(
+                    *nbr_samples[i, k].T,
+                    color="tab:cyan",
+                    lw=0.5,
+                    alpha=0.35,
+                    label=once(f"neighbours: {k_units} diffusion units each"),
+                )
         if nbr_pred is not None:
-            ax.plot(*nbr_pred[i].T, color="tab:blue", lw=1.0, alpha=0.9)
+            ax.plot(
+                *nbr_pred[i].T,
+                color="tab:blue",
+                lw=1.0,
+                alpha=0.9,
+                label=once("neighbours: Ω's future (from the units)"),
+            )
     ax.plot(*hist.T, color="k", lw=2.0, label="history (3 s)")
     ax.add_patch(plt.Rectangle((-2.25, -0.9), 4.5, 1.8, color="k", alpha=0.8))
     if fmask.any():
@@ -185,6 +215,29 @@ def group_validation_keys(keys) -> dict[str, list[str]]:
     return {t: groups[t] for t, _ in VALIDATION_PANELS if t in groups}
 
 
+_LABELS = {
+    "loss": "loss",
+    "rmse_mean_m": "mean of 1-5 s",
+    "nll": "NLL",
+    "ade_m": "ADE",
+    "fde_m": "FDE",
+    "nbr_min_ade_m": "neighbours' minADE",
+    "nbr_min_fde_m": "neighbours' minFDE",
+    "lat_accuracy": "lateral",
+    "lon_accuracy": "longitudinal",
+}
+
+
+def metric_label(key: str) -> str:
+    """A validation key as a reader names it: ``val_rmse_5s_m`` -> ``5 s``."""
+    k = key.removeprefix("val_")
+    if k.startswith("rmse_") and k.endswith("s_m") and k[5:-3].isdigit():
+        return f"{k[5:-3]} s"
+    if k.startswith("nll_") and k.endswith("s") and k[4:-1].isdigit():
+        return f"NLL {k[4:-1]} s"
+    return _LABELS.get(k, k.replace("_", " "))
+
+
 def best_checkpoint_step(
     records: list[dict], best_metric: str = TrainConfig.best_metric, selection: str | None = None
 ) -> int | None:
@@ -222,7 +275,10 @@ def plot_training_curves(
     epochs = [r for r in records if r.get("kind") == "epoch"]
     if not steps:
         raise InputError(None, "no step records to plot")
-    groups = group_validation_keys({k for r in epochs for k in r if k.startswith("val_")})
+    # a key no epoch gave a value (a metric this run does not compute) would be an empty panel
+    groups = group_validation_keys(
+        {k for r in epochs for k, v in r.items() if k.startswith("val_") and v is not None}
+    )
     n = 1 + len(groups)
     ncols = min(n, 3)
     nrows = -(-n // ncols)
@@ -233,9 +289,16 @@ def plot_training_curves(
     stages = list(dict.fromkeys(r.get("stage", "train") for r in steps))
     for stage in stages:
         rs = [r for r in steps if r.get("stage", "train") == stage]
-        axes[0].plot([r["step"] for r in rs], [r["loss"] for r in rs], lw=0.8, label=stage)
+        axes[0].plot(
+            [r["step"] for r in rs], [r["loss"] for r in rs], lw=0.8, label=f"{stage} stage"
+        )
     axes[0].set_ylabel("training loss")
-    axes[0].set_yscale("symlog")
+    # A linear axis over the central 98 % of the losses: the first steps' spike would flatten
+    # the rest, and a log axis over an NLL (which goes negative) shows one tick.
+    losses = np.asarray([r["loss"] for r in steps], float)
+    lo, hi = np.percentile(losses, [1, 99]) if len(losses) > 1 else (losses[0], losses[0])
+    pad = 0.1 * max(hi - lo, 1e-6)
+    axes[0].set_ylim(lo - pad, hi + pad)
     boundaries = [
         b["step"] for a, b in itertools.pairwise(steps) if a.get("stage") != b.get("stage")
     ]
@@ -246,11 +309,12 @@ def plot_training_curves(
         for k, c in zip(keys, colors, strict=True):
             rs = [r for r in epochs if r.get(k) is not None]
             style = dict(color="k", ls="--") if k == best_metric else dict(color=c)
-            label = k.removeprefix("val_")
+            label = metric_label(k) + (" (selects the best)" if k == best_metric else "")
             ax.plot(
                 [r["step"] for r in rs], [r[k] for r in rs], marker="o", ms=3, label=label, **style
             )
-        ax.set_ylabel(title)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel(title.removeprefix("validation "))
         ax.legend(fontsize=7, ncol=2 if len(keys) > 4 else 1)
     for ax in axes[:n]:
         ax.set_xlabel("step")

@@ -95,3 +95,32 @@ def test_an_interrupted_training_stops_the_demo(tmp_path, monkeypatch, signal_na
     with pytest.raises(raised):
         demo.run_demo(tmp_path / "demo", progress=False)
     assert not (tmp_path / "demo" / "results.json").exists()
+
+
+def test_the_report_gives_the_gain_and_the_majority_share(tmp_path):
+    rmse = lambda *v: dict(zip(("1s", "2s", "3s", "4s", "5s"), v, strict=True))  # noqa: E731
+    results = {
+        "model": {"rmse_m": rmse(0.2, 0.5, 1.0, 1.6, 2.0), "samples": 800},
+        "cv": {"rmse_m": rmse(0.25, 0.5, 1.25, 2.0, 4.0)},
+        "val": {"lat_accuracy": 0.85, "lon_accuracy": 0.999},
+    }
+    splits = {
+        "val": {
+            "lat_maneuver": {"keep": 85, "left": 10, "right": 5},
+            "lon_maneuver": {"normal": 99, "braking": 1},
+        }
+    }
+    text = demo.report(results, splits, tmp_path, [str(tmp_path / "figures" / "a.png")])
+    lines = text.splitlines()
+    assert lines[0] == "[demo] RMSE on the test split (m), 800 windows:"
+    assert lines[4].split() == ["gain", "20.0%", "0.0%", "20.0%", "20.0%", "50.0%"]
+    assert (
+        "lateral maneuver accuracy on validation 0.850, majority class 'keep' 0.850 (no better)"
+        in text
+    )
+    assert (
+        "longitudinal maneuver accuracy on validation 0.999, majority class 'normal' 0.990" in text
+    )
+    assert "0.990 (no better)" not in text and "xdg-open" in text
+    worse = dict(results, model={"rmse_m": rmse(0.3, 0.6, 1.3, 2.1, 4.4), "samples": 800})
+    assert "10.0 % worse than CV at 5 s" in demo.report(worse, splits, tmp_path, [])

@@ -115,3 +115,29 @@ def test_training_curves_with_every_panel_and_a_stage_change(tmp_path):
     plot_training_curves(out, records)
     w, h = png_size(out)
     assert w > 1500 and h > 700  # 2 rows of 3 panels
+
+
+def test_metric_labels_read_as_a_person_names_them():
+    from cdstraj_jax.viz import metric_label
+
+    assert [metric_label(k) for k in ("val_rmse_5s_m", "val_rmse_mean_m", "val_lat_accuracy")] == [
+        "5 s",
+        "mean of 1-5 s",
+        "lateral",
+    ]
+    assert metric_label("val_nll_3s") == "NLL 3 s" and metric_label("val_odd_key") == "odd key"
+
+
+def test_a_metric_without_values_gets_no_panel(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    from cdstraj_jax import viz
+
+    seen = {}
+    group = viz.group_validation_keys
+    monkeypatch.setattr(
+        viz, "group_validation_keys", lambda keys: seen.setdefault("g", group(keys))
+    )
+    records = [{"kind": "step", "step": s, "loss": 1.0 / s, "stage": "mse"} for s in range(1, 5)]
+    records += [{"kind": "epoch", "step": 4, "val_rmse_1s_m": 0.5, "val_nbr_min_fde_m": None}]
+    viz.plot_training_curves(tmp_path / "c.png", records)
+    assert seen["g"] == {"validation RMSE (m)": ["val_rmse_1s_m"]}

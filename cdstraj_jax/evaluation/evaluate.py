@@ -79,8 +79,10 @@ def predicted_batches(
     num_inference_steps: int | None = None,
     batch_size: int | None = None,
     max_batches: int | None = None,
+    progress: bool = False,
 ) -> Iterator[tuple[dict, model.Outputs]]:
-    """Yields ``(batch, outputs)`` over ``split`` in file order (padded batches).
+    """Yields ``(batch, outputs)`` over ``split`` in file order (padded batches); with
+    ``progress``, a progress bar of the batches on stderr.
 
     Batch ``i`` is predicted with ``fold_in(key, i)``, so the same key gives the same
     predictions in :func:`evaluate_points` and :func:`predictor_errors`. For an
@@ -89,7 +91,13 @@ def predicted_batches(
     """
     bs = batch_size or cfg.train.eval_batch_size
     predict = ens.predict_members if isinstance(params, ens.Ensemble) else model.predict
-    for i, batch in enumerate(ds.batches(split, bs, shuffle=False, pad=True)):
+    batches = ds.batches(split, bs, shuffle=False, pad=True)
+    if progress:
+        from tqdm import tqdm
+
+        total = ds.num_batches(split, bs)
+        batches = tqdm(batches, total=total, desc=f"evaluate {split}", unit="batch")
+    for i, batch in enumerate(batches):
         if max_batches is not None and i >= max_batches:
             break
         out = predict(
@@ -119,6 +127,7 @@ def evaluate_points(
     batch_size: int | None = None,
     max_batches: int | None = None,
     nested: bool = False,
+    progress: bool = False,
 ) -> dict[str, dict]:
     """Metrics of the model on ``split``, once per point prediction, from one prediction pass.
 
@@ -160,6 +169,7 @@ def evaluate_points(
         num_inference_steps=num_inference_steps,
         batch_size=batch_size,
         max_batches=max_batches,
+        progress=progress,
     ):
         preds = {p: fn(out) for p, fn in point_fns.items()}
         if isinstance(params, ens.Ensemble):
@@ -353,6 +363,7 @@ def evaluate_run(
     seed: int = 0,
     point: str = "mode",
     points: tuple[str, ...] | None = None,
+    progress: bool = False,
 ) -> dict:
     """What ``cdstraj evaluate`` prints: metrics of a run (or a baseline) on ``split``.
 
@@ -383,6 +394,7 @@ def evaluate_run(
         num_samples=num_samples,
         method=method,
         num_inference_steps=num_inference_steps,
+        progress=progress,
     )
     results = {
         p: {

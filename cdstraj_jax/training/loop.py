@@ -694,6 +694,7 @@ def _train(
         }
 
     feed, stopped_by = None, None
+    compiled: set[str] = set()  # the stages whose step has run once (compiled)
     try:
         with _Interrupt() as interrupt:
             while epoch < epochs:
@@ -717,9 +718,18 @@ def _train(
                 )
                 pending = None  # a periodic checkpoint waiting for its loss to be finite
                 for b, device_batch in feed:
+                    first = stage not in compiled
+                    if first and bar is not None:
+                        bar.set_description(f"compiling the {stage} step")
                     state, metrics = steps[stage](state, device_batch, base_key)
                     step_i += 1
                     loss = float(metrics["loss"])
+                    if first:
+                        compiled.add(stage)
+                        if bar is not None:
+                            # the compile is not training time: the rate and ETA leave it out
+                            bar.unpause()
+                            bar.set_description(f"train ({stage})")
                     gnorm = float(metrics["grad_norm"])
                     if not (bool(metrics["finite"]) and math.isfinite(gnorm)):
                         raise _diverged(step_i, loss, gnorm, ckpt, workdir)
