@@ -62,11 +62,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cdstraj_jax.data.formats.tracks import (
+from cdstraj_jax.data.formats.kinematics import heading_from_velocity
+from cdstraj_jax.data.formats.text import (
     duplicate_error,
     first_line,
     header_names,
-    heading_from_velocity,
     number_option,
     numeric_column,
     read_csv,

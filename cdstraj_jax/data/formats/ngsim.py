@@ -66,7 +66,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cdstraj_jax.data.formats.tracks import (
+from cdstraj_jax.data.formats.kinematics import (
+    heading_from_velocity,
+    windowed_velocity,
+)
+from cdstraj_jax.data.formats.text import (
     FEET,
     RowLocator,
     check_final_line,
@@ -74,15 +78,13 @@ from cdstraj_jax.data.formats.tracks import (
     duplicate_error,
     first_line,
     header_names,
-    heading_from_velocity,
     is_number,
     line_stats,
     number_option,
     numeric_column,
     read_csv,
-    sorted_codes,
-    windowed_velocity,
 )
+from cdstraj_jax.data.formats.tracks import sorted_codes
 from cdstraj_jax.data.schema import concat_tracks, make_track_table
 from cdstraj_jax.errors import InputError
 

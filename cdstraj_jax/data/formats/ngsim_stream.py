@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from cdstraj_jax.data.formats import ngsim
-from cdstraj_jax.data.formats.tracks import (
+from cdstraj_jax.data.formats.text import (
     RowLocator,
     check_final_line,
     first_line,

@@ -52,7 +52,7 @@ import pyarrow.compute as pc
 import pyarrow.csv as pcsv
 
 from cdstraj_jax.data.formats.ngsim import COLUMNS, FRAME_S
-from cdstraj_jax.data.formats.tracks import FEET
+from cdstraj_jax.data.formats.text import FEET
 from cdstraj_jax.data.schema import velocity_from_positions
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.io import atomic_path
