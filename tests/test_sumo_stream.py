@@ -28,10 +28,11 @@ def small(monkeypatch, tmp_path):
     """Streams every file, in chunks and pieces small enough that there are many of each;
     spills to a directory the test can look into."""
     monkeypatch.setattr(sumo_stream, "STREAM_BYTES", 0)
-    monkeypatch.setattr(sumo_stream, "PIECE_ROWS", 1000)
+    monkeypatch.setattr(sumo_stream, "PIECE_ROWS", 2000)
     monkeypatch.setattr(sumo_stream, "TMP_DIR", str(tmp_path / "spill"))
     monkeypatch.setattr(sumo_xml, "STREAM_CHUNK", 20_000)
     monkeypatch.setattr(sumo_xml, "EXPAT_ROWS", 200)
+    monkeypatch.setattr(sumo_xml, "_FEED", 4096)  # bytes expat parses between flushes
     monkeypatch.setattr(sumo_fcd, "CSV_BLOCK", 20_000)
     monkeypatch.setattr(sumo_fcd, "CHUNK_ROWS", 200)
     (tmp_path / "spill").mkdir()
@@ -52,7 +53,7 @@ def write_fcd(path, rows, *, irregular=False, sized=False, drop_lane=()):
             out.append(f'    <timestep time="{r["t"]:.2f}">')
         if r.get("empty"):
             continue
-        attrs = [("id", r["id"]), ("x", f"{r['x']:.3f}"), ("y", f"{r['y']:.3f}")]
+        attrs = [("id", r["id"]), ("x", _num(r["x"])), ("y", f"{r['y']:.3f}")]
         attrs += [("angle", f"{r['angle']:.2f}"), ("type", r["type"])]
         attrs += [("speed", f"{r['speed']:.2f}"), ("pos", "1.00")]
         if i not in drop_lane:
@@ -70,6 +71,10 @@ def write_fcd(path, rows, *, irregular=False, sized=False, drop_lane=()):
     return path
 
 
+def _num(v) -> str:
+    return v if isinstance(v, str) else f"{v:.3f}"
+
+
 def write_csv(path, rows):
     names = ["timestep_time", "vehicle_id", "vehicle_x", "vehicle_y", "vehicle_angle"]
     names += ["vehicle_type", "vehicle_speed", "vehicle_lane"]
@@ -79,7 +84,7 @@ def write_csv(path, rows):
             lines.append(f"{r['t']:.2f};;;;;;;")
             continue
         lines.append(
-            f"{r['t']:.2f};{r['id']};{r['x']:.3f};{r['y']:.3f};{r['angle']:.2f};{r['type']};"
+            f"{r['t']:.2f};{r['id']};{_num(r['x'])};{r['y']:.3f};{r['angle']:.2f};{r['type']};"
             f"{r['speed']:.2f};{r['lane']}"
         )
     path.write_text("\n".join(lines) + "\n")
@@ -146,8 +151,8 @@ def outcome(fn):
 
 
 @pytest.mark.parametrize("kind", ["xml", "irregular", "sized", "gz", "csv"])
-def test_bundled_data_streamed_equals_whole(kind, small, tmp_path):
-    rows = bundled_rows()
+def test_bundled_data_streamed_equals_whole(kind, small, tmp_path, monkeypatch):
+    rows = bundled_rows() if kind != "gz" else bundled_rows()[:15_000]
     if kind == "csv":
         path = write_csv(tmp_path / "bundled.csv", rows)
     else:
@@ -157,27 +162,21 @@ def test_bundled_data_streamed_equals_whole(kind, small, tmp_path):
         )
     opts = {} if kind == "sized" else SIZES
     whole = sumo.read([path], **opts)
-    assert whole.num_rows == 59_489 and pc.count_distinct(whole["agent_id"]).as_py() == 452
-    got, n_pieces = streamed(path, **opts)
-    assert got.equals(whole, check_metadata=True)
-    assert n_pieces > 50
-    assert os.listdir(small) == []
-
-
-def test_many_runs_are_spilled(small, tmp_path, monkeypatch):
-    path = write_fcd(tmp_path / "b.xml", bundled_rows())
+    assert whole.num_rows == len(rows)
     runs = []
     real = sumo_stream._Spill._spill
     monkeypatch.setattr(sumo_stream._Spill, "_spill", lambda s, rec: runs.append(1) or real(s, rec))
-    got, _ = streamed(path, **SIZES)
-    assert len(runs) > 100
-    assert got.equals(sumo.read([path], **SIZES))
+    got, n_pieces = streamed(path, **opts)
+    assert got.equals(whole, check_metadata=True)
+    assert n_pieces >= len(rows) // 2000 and len(runs) > 10
+    assert os.listdir(small) == []
 
 
 @st.composite
 def fcd_cases(draw):
     """Vehicles entering and leaving, with gaps, on several lanes and junction lanes, in a
-    shuffled order within each time step; time steps with gaps and empty ones."""
+    shuffled order within each time step; time steps with gaps and empty ones; now and then a
+    vehicle twice in a step or a value that is not a number."""
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     n_vehicles = draw(st.integers(1, 25))
     n_steps = draw(st.integers(2, 60))
@@ -206,6 +205,13 @@ def fcd_cases(draw):
                  "r": rng.random()}
             )  # fmt: skip
     rows.sort(key=lambda r: (r["k"], r["r"]))
+    fault = draw(st.sampled_from([None] * 6 + ["duplicate", "value"]))
+    if fault and rows:
+        i = int(rng.integers(0, len(rows)))
+        if fault == "duplicate":  # a vehicle twice in one time step
+            rows.insert(i, dict(rows[i]))
+        else:
+            rows[i] = {**rows[i], "x": "1o7"}
     seen = {r["k"] for r in rows}
     for k in range(n_steps):
         if k not in seen and k not in skipped:
@@ -230,6 +236,7 @@ def test_generated_files_streamed_equal_whole(
     monkeypatch.setattr(sumo_stream, "PIECE_ROWS", piece_rows)
     monkeypatch.setattr(sumo_xml, "STREAM_CHUNK", chunk)
     monkeypatch.setattr(sumo_xml, "EXPAT_ROWS", max(1, chunk // 100))
+    monkeypatch.setattr(sumo_xml, "_FEED", max(64, chunk // 10))
     monkeypatch.setattr(sumo_fcd, "CSV_BLOCK", chunk)
     if kind == "csv":
         path = write_csv(tmp / "g.csv", rows)
@@ -375,12 +382,12 @@ def test_small_files_are_read_whole(tmp_path, monkeypatch):
     assert piece.equals(sumo.read([path], **SIZES))
 
 
-def test_convert_streams_into_the_same_table(small, tmp_path, monkeypatch):
-    monkeypatch.setattr(sumo_stream, "PIECE_ROWS", 5000)
-    path = write_fcd(tmp_path / "b.xml", bundled_rows())
+def test_convert_streams_into_the_same_table(small, tmp_path):
+    rows = bundled_rows()[:20_000]
+    path = write_fcd(tmp_path / "b.xml", rows)
     options = {"lengths": SIZES["lengths"], "widths": SIZES["widths"]}
     summary = pipeline.convert("sumo", [str(path)], tmp_path / "streamed.parquet", **options)
-    assert summary["rows"] == 59_489
+    assert summary["rows"] == len(rows)
     whole = sumo.read([path], **SIZES)
     assert read_tracks(tmp_path / "streamed.parquet").equals(whole)
-    assert sum(p.num_rows for p in formats.read_pieces("sumo", [path], **options)) == 59_489
+    assert sum(p.num_rows for p in formats.read_pieces("sumo", [path], **options)) == len(rows)

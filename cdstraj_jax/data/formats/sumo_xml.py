@@ -29,6 +29,7 @@ STREAM_CHUNK = 8 << 20
 EXPAT_ROWS = 1 << 16
 """Vehicle rows of a chunk of :func:`xml_chunks` on the expat path."""
 _FEED = 1 << 20
+"""Bytes fed to expat at a time (a chunk of :func:`xml_chunks` ends between feeds)."""
 
 
 def _xml_header(path: Path) -> dict:
