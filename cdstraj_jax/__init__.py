@@ -9,7 +9,8 @@ tools and the CLI start without loading JAX):
 * data: :func:`read_tracks`, :func:`write_tracks`, :func:`make_track_table`,
   :func:`write_samples`, :class:`SampleDataset`, :func:`mirror_batch`
 * diffusion: :mod:`diffusion` (``make_schedule``, ``q_sample``, ``sample``, ``eps_loss``, ...)
-* model: :func:`init`, :func:`apply`, :func:`predict`, :class:`Outputs`
+* model: :func:`init`, :func:`apply`, :func:`predict`, :class:`Outputs`,
+  :func:`sample_trajectories` (K futures of each target from its maneuver mixture)
 * training and evaluation: :func:`train`, :func:`evaluate_run`, :class:`MetricAccumulator`,
   :func:`compare_predictors` (vehicle-clustered bootstrap intervals)
 * ensembles of runs: :func:`load_predictor`, :class:`Ensemble`, :func:`predict_members`
@@ -41,6 +42,7 @@ _LAZY = {
     "init": ("cdstraj_jax.models.cdstraj", "init"),
     "apply": ("cdstraj_jax.models.cdstraj", "apply"),
     "predict": ("cdstraj_jax.models.cdstraj", "predict"),
+    "sample_trajectories": ("cdstraj_jax.models.mixture", "sample_trajectories"),
     "Outputs": ("cdstraj_jax.models.cdstraj", "Outputs"),
     "train": ("cdstraj_jax.training.loop", "train"),
     "evaluate_run": ("cdstraj_jax.evaluation.evaluate", "evaluate_run"),

@@ -207,6 +207,7 @@ def cmd_predict(args):
         which=args.checkpoint,
         seed=args.seed,
         overwrite=args.overwrite,
+        target_samples=args.target_samples,
     )
     _show(args, summary)
 
@@ -404,6 +405,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_args(pr)
     pr.add_argument("--out", required=True, help="predictions file (.parquet)")
     pr.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    pr.add_argument(
+        "--target-samples",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also write K futures of each target drawn from its predicted maneuver mixture",
+    )
     pr.set_defaults(func=cmd_predict)
 
     pl = sub.add_parser("plot", help="scene PNGs of a run's predictions and its training curves")

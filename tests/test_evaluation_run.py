@@ -573,4 +573,34 @@ def test_the_readme_python_blocks_run_as_written(run, tmp_path, monkeypatch, cap
         exec(compile(block, "README.md", "exec"), namespace)
     out = capsys.readouterr().out
     assert "(20, 256, 25, 2)" in out and "(64, 6, 25, 2) (64, 6)" in out
+    assert "(64, 50, 25, 2)" in out
     assert namespace["out"].mu.shape == (64, 6, 25, 2)
+
+
+def test_predict_writes_k_target_futures_from_the_mixture(run, tmp_path, capsys):
+    data = ["--workdir", str(run / "run"), "--data", str(run / "samples")]
+    plain, sampled = tmp_path / "plain.parquet", tmp_path / "sampled.parquet"
+    assert main(["predict", *data, "--out", str(plain)]) == 0
+    assert main(["predict", *data, "--out", str(sampled), "--target-samples", "7"]) == 0
+    a, b = pq.read_table(plain), pq.read_table(sampled)
+    assert json.loads(b.schema.metadata[b"shapes"])["target_samples"] == [7, 25, 2]
+    n = b.num_rows
+
+    def col(table, name, *shape):
+        return np.asarray(table.column(name).combine_chunks().values).reshape(n, *shape)
+
+    # the modes are the same with and without the samples (their own key stream)
+    np.testing.assert_array_equal(col(a, "mu", 6, 25, 2), col(b, "mu", 6, 25, 2))
+    futures = col(b, "target_samples", 7, 25, 2)
+    assert np.isfinite(futures).all() and futures.std(1).mean() > 0
+    expect = to_scene(
+        futures.reshape(n, -1, 2),
+        b.column("origin_x").to_numpy(),
+        b.column("origin_y").to_numpy(),
+        b.column("rotation").to_numpy(),
+    ).reshape(futures.shape)
+    np.testing.assert_allclose(col(b, "target_samples_scene", 7, 25, 2), expect, atol=1e-3)
+    assert (
+        main(["predict", *data, "--out", str(tmp_path / "x.parquet"), "--target-samples", "-1"])
+        == 2
+    )

@@ -5,7 +5,10 @@ One row per sample: ``scene, agent_id, t0, origin_x, origin_y, rotation`` (to ma
 left/normal, ...), ``mu [M, F, 2]`` and ``sigma [M, F, 2]`` (metres, agent frame), ``rho
 [M, F]``, ``mu_scene [M, F, 2]`` (metres, the scene's frame), ``best_mode``, and
 ``lat_probs [3]``, ``lon_probs [2]`` where the model has maneuver heads. Array columns are
-fixed-size lists of the flattened arrays; their shapes are in the schema metadata.
+fixed-size lists of the flattened arrays; their shapes are in the schema metadata. With
+``--target-samples K``: ``target_samples [K, F, 2]`` (agent frame) and ``target_samples_scene``,
+K futures of the target drawn from its maneuver mixture (a mode by its probability, then each
+frame's Gaussian), beside the K diffusion units of each neighbour that ``--samples`` sets.
 
 An ensemble of runs (``cdstraj predict --ensemble RUN RUN...``) writes its pooled mixture
 (:func:`cdstraj_jax.evaluation.ensemble.pool`): ``E · M`` modes, member-major (mode ``j`` is
@@ -31,9 +34,11 @@ import pyarrow.parquet as pq
 
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.windows import to_scene
+from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn, predicted_batches
 from cdstraj_jax.io import atomic_path, check_output_file
+from cdstraj_jax.models.mixture import sample_trajectories
 
 TABLE = "predictions"
 """The ``cdstraj.table`` schema metadata of a predictions file."""
@@ -88,6 +93,7 @@ def predict_run(
     batch_size: int | None = None,
     num_samples: int | None = None,
     overwrite: bool = False,
+    target_samples: int = 0,
 ) -> dict:
     """Writes ``out`` (Parquet, atomically); returns ``{"rows", "out", "modes"}``.
 
@@ -97,14 +103,30 @@ def predict_run(
         seed: batch ``i`` is predicted with ``fold_in(key(seed), i)``, as ``cdstraj evaluate``
             predicts it, so the rows are the predictions it scores.
         overwrite: replace an existing ``out`` (else it is refused before any work).
+        target_samples: ``K`` futures of each target drawn from its predicted mixture
+            (:func:`~cdstraj_jax.models.mixture.sample_trajectories`), written as
+            ``target_samples`` ``[K, F, 2]`` (agent frame) and ``target_samples_scene``; 0
+            writes none. They draw from their own stream, ``fold_in(key(seed), 2**32 - 1)``,
+            so the modes are the same with and without them.
     """
+    if target_samples < 0:
+        raise InputError(None, f"--target-samples {target_samples}: need 0 or more")
     check_output_file(out, overwrite=overwrite)
     ds = SampleDataset(data_dir)
     cfg, params, step = load_predictor(workdir, which=which, data=ds)
     ensemble = isinstance(params, ens.Ensemble)
+    sample_key = jax.random.fold_in(jax.random.key(seed), np.uint32(2**32 - 1))
     parts: dict[str, list] = {}
-    for batch, out_b in predicted_batches(
-        params, ds, cfg, split, jax.random.key(seed), num_samples=num_samples, batch_size=batch_size
+    for i, (batch, out_b) in enumerate(
+        predicted_batches(
+            params,
+            ds,
+            cfg,
+            split,
+            jax.random.key(seed),
+            num_samples=num_samples,
+            batch_size=batch_size,
+        )
     ):
         keep = np.asarray(batch["sample_mask"])
         point = None
@@ -134,6 +156,18 @@ def predict_run(
         if out_b.lat_log_probs is not None:
             cols["lat_probs"] = np.asarray(out_b.lat_probs)[keep]
             cols["lon_probs"] = np.asarray(out_b.lon_probs)[keep]
+        if target_samples:
+            futures, _ = sample_trajectories(
+                out_b, jax.random.fold_in(sample_key, i), target_samples
+            )
+            futures = np.asarray(futures)[keep]
+            cols["target_samples"] = futures
+            cols["target_samples_scene"] = to_scene(
+                futures.reshape(len(futures), -1, 2),
+                batch["origin_x"][keep],
+                batch["origin_y"][keep],
+                batch["rotation"][keep],
+            ).reshape(futures.shape)
         if point is not None:
             cols["point"] = point
             cols["point_scene"] = to_scene(

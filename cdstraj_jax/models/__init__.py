@@ -16,6 +16,7 @@ from cdstraj_jax.models.cdstraj import (
     predict,
 )
 from cdstraj_jax.models.decoder import NUM_LAT, NUM_LON, NUM_MODES, mode_index, mode_onehots
+from cdstraj_jax.models.mixture import sample_trajectories
 
 __all__ = [
     "NUM_LAT",
@@ -36,4 +37,5 @@ __all__ = [
     "module",
     "param_count",
     "predict",
+    "sample_trajectories",
 ]
