@@ -172,8 +172,13 @@ def plot_scene(
         )
     ax.set_title(title or "")
     ax.set_xlabel("x along the target's heading (m)")
-    ax.set_ylabel("y, left (m)")
-    ax.set_aspect("equal", adjustable="datalim")
+    # Lanes are a few metres wide and a 5 s future 100 m long: at equal scales a lane change
+    # is a flat line. y is stretched to what is drawn, at least ±6 m around the target.
+    ax.autoscale_view()
+    lo, hi = ax.get_ylim()
+    lo, hi = min(lo, -6.0), max(hi, 6.0)
+    ax.set_ylim(lo, hi)
+    ax.set_ylabel("y, left (m; stretched)")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=7, ncol=2)
     fig.tight_layout()
