@@ -31,6 +31,10 @@ def demo_config() -> Config:
             context_ffn_dim=128,
             denoiser_hidden=(128, 128),
             omega_dim=64,
+            # CV from the last history step, as the baseline extrapolates: SUMO's positions
+            # carry no noise to average out, and on validation it is 6 % better (mean RMSE
+            # 2.22 m against 2.36 m with the 3-frame default; docs/results.md)
+            cv_lookback_frames=1,
         ),
         diffusion=dataclasses.replace(
             DiffusionConfig(), max_neighbours=6, train_units=2, num_units=8, sampler_steps=5
