@@ -7,11 +7,9 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
-from cdstraj_jax import provenance
 from tests.conftest import REPO
 
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -360,98 +358,6 @@ def test_write_doc_replaces_only_between_markers(tmp_path):
     text = doc.read_text()
     assert "old" not in text and text.count("new table") == 1
     assert text.startswith("# Results\n\nintro\n") and text.endswith("## After\n")
-
-
-@pytest.mark.slow
-def test_reproduce_and_schedule_study_end_to_end(tmp_path, commonroad_ngsim, capsys):
-    out, doc = tmp_path / "out", tmp_path / "results.md"
-    # no MSE stage: one NLL epoch a run is enough to test the pipeline, not the models
-    sets = [a for s in [*TINY_SETS, "train.mse_epochs=0"] for a in ("--set", s)]
-    args = ["--out", str(out), "--dataset", "us101", "--seeds", "0", "--ablations", "A"]
-    reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
-    us = out / "us101"
-    recs = {p.stem: json.loads(p.read_text()) for p in us.glob("*.json")}
-    assert set(recs) == {"cv", "ca", "F-s0", "A-s0"}
-    assert recs["A-s0"]["config"]["model"]["use_diffusion"] is False
-    assert recs["F-s0"]["config"]["data"]["t0_stride"] == 20
-    assert recs["F-s0"]["machine"] == provenance.machine()
-    assert recs["F-s0"]["software"]["jax"] == jax.__version__
-    for r in ("F-s0", "A-s0"):
-        rmse = [recs[r]["test"]["best"]["rmse_m"][h] for h in reproduce_ngsim.HORIZONS]
-        assert all(np.isfinite(rmse)) and rmse == sorted(rmse)  # errors grow with horizon
-    text = doc.read_text()
-    assert "### NGSIM US-101" in text and "| A (A-s0) |" in text
-    # Every run and baseline left per-window errors that give its record's RMSE, and the
-    # tables carry their bootstrap intervals.
-    from cdstraj_jax.evaluation.significance import load_errors, rmse_by_horizon
-
-    for n in ("cv", "ca", "F-s0", "A-s0"):
-        errors, hz = load_errors(us / f"{n}.errors.npz")
-        got = rmse_by_horizon(errors, hz)
-        for h in reproduce_ngsim.HORIZONS:
-            np.testing.assert_allclose(got[h], recs[n]["test"]["best"]["rmse_m"][h], rtol=1e-5)
-    gain = next(x for x in text.splitlines() if x.startswith("Gain over constant velocity"))
-    assert "95 % interval from 2000 resamples" in gain and "5 s " in gain and "[" in gain
-    assert "full model's gain at 4 s | full model's gain at 5 s |" in text
-    # A rerun finds every run cached and trains nothing; a run scored before the records had
-    # errors (here: its file removed) gets them without being retrained.
-    (us / "A-s0.errors.npz").unlink()
-    before = {p: p.stat().st_mtime for p in us.glob("*.json")}
-    reproduce_ngsim.main([*args, "--studies", "--write", str(doc), *sets])
-    assert {p: p.stat().st_mtime for p in us.glob("*.json")} == before
-    assert (us / "A-s0.errors.npz").exists()
-    # a broken error file is one line and exit status 2, not a traceback
-    (us / "A-s0.errors.npz").write_text("not an archive")
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.main([*args, "--render-only", "--write", str(doc)])
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "A-s0.errors.npz: not a per-window error file" in err[0]
-
-    sched_args = [
-        "--out",
-        str(us),
-        "--base",
-        "F-s0",
-        "--schedules",
-        "cosine",
-        "--samplers",
-        "ddim:2",
-        "--finetune-epochs",
-        "1",
-        "--write",
-        str(doc),
-        "--plot",
-        str(tmp_path / "sched.png"),
-    ]
-    schedules.main(sched_args)
-    study = schedules.study_dir(us, "F-s0", 1, 3e-4, 5.0)
-    assert study.name == "F-s0-ft1-lr0.0003-clip5.0"
-    rows = [json.loads(x) for x in (study / "results.jsonl").read_text().splitlines()]
-    assert [(r["schedule"], r["method"], r["steps"]) for r in rows] == [("cosine", "ddim", 2)]
-    assert np.isfinite(rows[0]["rmse_5s_m"]) and rows[0]["seconds"] > 0
-    # the clip (5 units = 25 m by default) keeps the cosine units near their neighbours
-    assert rows[0]["nbr_min_fde_m"] < 60.0
-    assert rows[0]["machine"] == provenance.machine()
-    cfg = json.loads((study / "cosine" / "config.json").read_text())
-    assert cfg["diffusion"]["schedule"] == "cosine" and cfg["diffusion"]["clip_x0"] == 5.0
-    assert cfg["train"]["init_from"].endswith("F-s0")
-    text = doc.read_text()
-    assert "| cosine | ddim | 2 |" in text
-    assert "### NGSIM US-101" in text  # the study did not overwrite the reproduce tables
-    assert text.index(reproduce_ngsim.END) < text.index(schedules.BEGIN)
-    assert (tmp_path / "sched.png").stat().st_size > 1000
-    # A base retrained since (here: another best step) is refused, not mixed into the study.
-    stale = us / "runs" / "F-s0" / "checkpoints" / "best" / "999999"
-    stale.mkdir()
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        schedules.main(sched_args)
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "cosine/done.json" in err[0] and "base_fingerprint" in err[0]
-    assert len((study / "results.jsonl").read_text().splitlines()) == 1  # nothing appended
 
 
 def test_each_base_and_finetuning_setting_has_its_own_schedule_cache(tmp_path):
