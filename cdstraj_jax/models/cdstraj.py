@@ -194,6 +194,64 @@ def unit_spread(units: jax.Array, axis: int) -> jax.Array:
     return jnp.std(units, axis=axis, ddof=1) / c4
 
 
+DIFFUSION_CHUNK_ROWS = 512
+"""Rows (agents × units) one chunk of :func:`present_units` diffuses at a time, at most."""
+
+
+def diffusion_chunk(num_agents: int, num_units: int) -> int:
+    """Agents per chunk of :func:`present_units`: ``DIFFUSION_CHUNK_ROWS // K`` (at least 1),
+    at most a quarter of the ``num_agents`` slots (rounded up), so a small batch with few
+    present neighbours also skips most of its absent slots."""
+    return max(1, min(DIFFUSION_CHUNK_ROWS // num_units, -(-num_agents // 4)))
+
+
+def present_units(units_of, keys, prep, valid, num_units: int, shape: tuple[int, ...]):
+    """``units_of(key, prep)`` for the present slots only: ``[B, M, K, *shape]``, 0 where absent.
+
+    The ``B·M`` slots are ordered present first (stable), and a ``while`` loop diffuses
+    chunks of :func:`diffusion_chunk` of them until every present slot is done: the work is
+    the present neighbours' (rounded up to a chunk), not the padded slots'. Each slot keeps
+    its own key and context, so its units are those of diffusing every slot; the absent
+    slots' units (which every output masks) are 0. Nothing is differentiated through it (the
+    sampler's inputs are under ``stop_gradient`` in training).
+
+    Args:
+        units_of: ``units_of(key, prep_i) -> [K, *shape]`` for one slot.
+        keys: ``[B, M]`` PRNG keys.
+        prep: a PyTree of ``[B, M, ...]`` arrays (the slots' hoisted contexts).
+        valid: ``[B, M]`` bool, the slot is present.
+        num_units: ``K``.
+        shape: one unit's shape.
+    """
+    b, m = valid.shape
+    p = b * m
+    chunk = diffusion_chunk(p, num_units)
+    n_max = -(-p // chunk)
+    flat_valid = valid.reshape(p)
+    order = jnp.argsort(~flat_valid, stable=True)
+    padded = jnp.concatenate([order, jnp.zeros((n_max * chunk - p,), order.dtype)])
+    key_data = jax.random.key_data(keys).reshape(p, -1)[padded]
+    impl = jax.random.key_impl(keys)
+    prep_f = jax.tree.map(lambda a: a.reshape(p, *a.shape[2:])[padded], prep)
+    n_chunks = (jnp.sum(flat_valid, dtype=jnp.int32) + chunk - 1) // chunk
+    dtype = jax.tree.leaves(prep)[0].dtype
+
+    def body(i, buf):
+        start = i * chunk
+        k = jax.random.wrap_key_data(
+            jax.lax.dynamic_slice_in_dim(key_data, start, chunk), impl=impl
+        )
+        pr = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk), prep_f)
+        return jax.lax.dynamic_update_slice_in_dim(buf, jax.vmap(units_of)(k, pr), start, 0)
+
+    buf = jnp.zeros((n_max * chunk, num_units, *shape), dtype)
+    buf = jax.lax.fori_loop(0, n_chunks, body, buf)
+    units = jnp.zeros((p, num_units, *shape), dtype).at[order].set(buf[:p])
+    return jnp.where(flat_valid.reshape(p, *(1,) * (1 + len(shape))), units, 0.0).reshape(
+        b, m, num_units, *shape
+    )
+
+
 def make_schedule(config: Config) -> diffusion.Schedule:
     """The diffusion schedule of ``config.diffusion``."""
     dc = config.diffusion
@@ -347,7 +405,7 @@ class CDSTraj(nnx.Module):
                 eta=eta,
             )
 
-        units = jax.vmap(jax.vmap(units_of))(keys, prep)  # [B, M, K, F, 2], diffusion units
+        units = present_units(units_of, keys, prep, sel_valid, num_units, (f, 2))
         pred_scaled = self.omega(units)  # Ω: [B, M, F, 2]
         spread_scaled = unit_spread(units, axis=2)
         keep = sel_valid[..., None, None]

@@ -33,6 +33,54 @@ def sinusoidal_embedding(pos: jax.Array, dim: int, max_period: float = 10_000.0)
     return emb
 
 
+ENCODER_CHUNK_ROWS = 256
+"""Sequences one chunk of :func:`present_rows` runs at a time, at most."""
+
+
+def present_chunk(rows: int) -> int:
+    """Rows per chunk of :func:`present_rows` for ``rows`` rows."""
+    return max(1, min(ENCODER_CHUNK_ROWS, -(-rows // 4)))
+
+
+def present_rows(fn, valid: jax.Array, xs, out_shape: tuple[int, ...], dtype) -> jax.Array:
+    """``fn(*xs)`` on the rows where ``valid`` is True; 0 on the others.
+
+    For a function whose result on an invalid row is 0 and that treats its rows
+    independently (the masked LSTM on an agent with no valid step). The rows are ordered valid
+    first (stable) and split into chunks of at most :data:`ENCODER_CHUNK_ROWS` (and at most a
+    quarter of the rows, rounded up); a ``scan`` over the chunks runs ``fn`` on a chunk only
+    while it holds a valid row (``lax.cond``), so the work is the valid rows' (rounded up to a
+    chunk), not the padded slots'. Differentiable: the gradient's scan skips the same chunks.
+
+    Args:
+        fn: ``fn(*chunk_xs) -> [chunk, *out_shape]``.
+        valid: ``[R]`` bool.
+        xs: a tuple of ``[R, ...]`` arrays.
+        out_shape: the shape of one row's result.
+        dtype: its dtype.
+
+    Returns:
+        ``[R, *out_shape]``.
+    """
+    r = valid.shape[0]
+    chunk = present_chunk(r)
+    n = -(-r // chunk)
+    order = jnp.argsort(~valid, stable=True)
+    padded = jnp.concatenate([order, jnp.zeros((n * chunk - r,), order.dtype)])
+    xs_c = tuple(a[padded].reshape(n, chunk, *a.shape[1:]) for a in xs)
+    count = jnp.sum(valid, dtype=jnp.int32)
+    zeros = jnp.zeros((chunk, *out_shape), dtype)
+
+    def body(_, inp):
+        i, xi = inp
+        y = jax.lax.cond(i * chunk < count, lambda a: fn(*a).astype(dtype), lambda a: zeros, xi)
+        return None, y
+
+    _, ys = jax.lax.scan(body, None, (jnp.arange(n), xs_c))
+    out = jnp.zeros((r, *out_shape), dtype).at[order].set(ys.reshape(n * chunk, *out_shape)[:r])
+    return jnp.where(valid.reshape(r, *(1,) * len(out_shape)), out, 0.0)
+
+
 class LSTM(nnx.Module):
     """A masked LSTM layer run with ``lax.scan`` over the time axis.
 
@@ -142,8 +190,16 @@ class TemporalEncoder(nnx.Module):
         """
         f = jax.nn.leaky_relu(self.embed(x), self.leaky_slope)
         if self.use_lstm:
-            out, _ = self.lstm(f, mask)
-            return out
+            lead, (t, e) = x.shape[:-2], f.shape[-2:]
+            rows = math.prod(lead)
+            out = present_rows(
+                lambda fc, mc: self.lstm(fc, mc)[0],
+                jnp.any(mask, axis=-1).reshape(rows),
+                (f.reshape(rows, t, e), mask.reshape(rows, t)),
+                (t, self.dim),
+                f.dtype,
+            )
+            return out.reshape(*lead, t, self.dim)
         t = x.shape[-2]
         out = self.proj(f) + sinusoidal_embedding(jnp.arange(t), self.dim)
         return jnp.where(mask[..., None], out, 0.0)
