@@ -13,10 +13,11 @@ The torch peer runs in a second process (``torch_cdstraj.py --serve``, started h
 implementations alternate run by run, so that all of them see the same machine; a run of at
 least 50 ms during which other processes used more than ``--max-foreign`` of the CPU is redone
 (``denoise.ForeignLoad``). ``seconds`` is the best of ``--repeats`` runs after compiling and a
-warm-up; ``compile_seconds`` is the first call(s) (JAX: the first call, compile included; torch:
-two calls, the first compiles under ``torch.compile``); ``gflop`` is the executed matmul work,
-2 × multiply-adds (JAX: counted from the jaxpr, scans times their length, since XLA's cost
-analysis counts a loop body once; torch: ``torch.utils.flop_counter``, with ``nn.LSTM``'s
+warm-up; ``compile_seconds`` is the first call(s) (JAX: the first call, compile included;
+torch eager: one warm-up call; ``torch.compile``: two calls, the first compiles); ``gflop`` is
+the executed matmul work, 2 × multiply-adds (JAX: counted from the jaxpr, scans times their
+length and the model's data-dependent loops by the chunks the batch makes it run, since XLA's
+cost analysis counts a loop body once; torch: ``torch.utils.flop_counter``, with ``nn.LSTM``'s
 oneDNN kernel counted by its shapes); ``peak_gflop_per_s`` is a 2048×2048 fp32 matmul of the
 same library timed in the same rounds; ``fraction_of_peak = gflop / seconds / peak``.
 
@@ -142,6 +143,8 @@ def executed_trips(cfg, batch: dict, num_units: int) -> dict:
     count = valid.sum(1)
     present = int(np.minimum(count, m_sel).sum())
     agents = int(np.asarray(batch["hist_mask"]).any(-1).sum() + np.minimum(count, c).sum())
+    if not hasattr(model, "diffusion_chunk"):  # a version that runs every slot: no such loops
+        return {}
     return {
         "while": -(-present // model.diffusion_chunk(b * m_sel, num_units)),
         "cond_in_scan": -(-agents // encoders.present_chunk(b * (1 + c))),
@@ -352,13 +355,14 @@ def run(args) -> list[dict]:
     try:
         for case in cases:
             c = parse_case(case)
+            long = c.get("steps", 0) >= 100 and c["batch"] >= 256  # minutes a call for torch
             prepared = {}
             if "jax" in impls:
                 r = JaxRunner(cfg, state, case, batches[case])
                 prepared["jax"] = (r.once, r.compile_seconds, r.gflop, os.getpid())
             eager_gflop = None
             for impl in torch_impls:
-                rep = peer.ask(cmd="prepare", impl=impl, case=case)
+                rep = peer.ask(cmd="prepare", impl=impl, case=case, warmup_calls=1 if long else 2)
                 gflop = rep["gflop"] if rep["gflop"] is not None else eager_gflop
                 if impl == "torch-eager":
                     eager_gflop = gflop
@@ -377,9 +381,7 @@ def run(args) -> list[dict]:
                 prepared["torch-compile"] = (p[0], p[1], rep["gflop"], p[3])
             times = {i: [] for i in prepared}
             peaks = {"jax": [], "torch": []}
-            repeats = (
-                args.repeats_long if c.get("steps", 0) >= 100 and c["batch"] >= 32 else args.repeats
-            )
+            repeats = args.repeats_long if long else args.repeats
             for _ in range(repeats):
                 if "jax" in prepared:
                     peaks["jax"].append(
@@ -437,8 +439,9 @@ def parse_args(argv=None):
     p.add_argument(
         "--repeats-long",
         type=int,
-        default=3,
-        help="timed runs of the DDPM-100 cases at batch >= 32 (3)",
+        default=1,
+        help="timed runs of predict-b256-ddpm100 (1; its torch calls take minutes, and "
+        "torch.compile warms up with one call there, not two)",
     )
     p.add_argument("--max-foreign", type=float, default=0.03)
     p.add_argument("--json", action="store_true", help="one JSON line per implementation and case")

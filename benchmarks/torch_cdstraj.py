@@ -977,7 +977,16 @@ def parse_case(case: str) -> dict:
 class Runner:
     """One implementation (eager or compiled) of one case, ready to time."""
 
-    def __init__(self, cfg, flat_params, impl: str, case: str, batch_np: dict, num_units: int):
+    def __init__(
+        self,
+        cfg,
+        flat_params,
+        impl: str,
+        case: str,
+        batch_np: dict,
+        num_units: int,
+        warmup_calls: int = 2,
+    ):
         self.cfg, self.impl, self.case = cfg, impl, parse_case(case)
         torch.manual_seed(0)
         self.model = TorchCDSTraj(cfg)
@@ -992,11 +1001,13 @@ class Runner:
         else:
             self.model.eval()
         t0 = time.perf_counter()
-        self.call()  # compiles (torch-compile), warms up (both)
-        self.call()
+        if impl == "torch-eager":  # one warm-up call, its FLOPs counted
+            self.gflop = count_flops(self.call) / 1e9
+        else:  # the first call compiles, the second warms up; compiled code runs no aten ops
+            for _ in range(warmup_calls):  # to count, so the same network's eager count stands
+                self.call()
+            self.gflop = None
         self.compile_seconds = time.perf_counter() - t0
-        # Compiled code runs no aten ops to count: the same network's eager count stands.
-        self.gflop = count_flops(self.call) / 1e9 if impl == "torch-eager" else None
 
     def call(self):
         if self.case["kind"] == "train":
@@ -1040,7 +1051,13 @@ def serve(args) -> None:
             prefix = f"batch/{case}/"
             batch = {k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)}
             r = Runner(
-                cfg, flat, req["impl"], case, batch, req.get("num_units") or cfg.diffusion.num_units
+                cfg,
+                flat,
+                req["impl"],
+                case,
+                batch,
+                req.get("num_units") or cfg.diffusion.num_units,
+                req.get("warmup_calls", 2),
             )
             runners[(req["impl"], case)] = r
             reply = {"compile_seconds": r.compile_seconds, "gflop": r.gflop}
@@ -1065,21 +1082,30 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=8, help="--check: batch size (8)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--serve", action="store_true", help="the timing protocol of model_speed.py")
-    p.add_argument("--data", help="--serve: the .npz of parameters and batches")
+    p.add_argument(
+        "--data",
+        help="--check: a sample directory (default: the bundled SUMO scenes); "
+        "--serve: the .npz of parameters and batches",
+    )
     return p.parse_args(argv)
 
 
 def check(args) -> dict:
-    """:func:`compare` on ``--batch`` windows of the bundled SUMO data, DDIM and DDPM."""
+    """:func:`compare` on ``--batch`` training windows of ``--data`` (a sample directory; default
+    the bundled SUMO scenes), under the config's sampler and exact DDPM."""
     import jax
     from train_step import benchmark_config, bundled_samples
 
+    from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.models import cdstraj
 
     cfg = benchmark_config(args.config, args.set, args.batch)
     params = cdstraj.init(jax.random.key(0), cfg)
-    with bundled_samples(cfg) as ds:
-        batch = next(ds.batches("train", args.batch, seed=0))
+    if args.data:
+        batch = next(SampleDataset(args.data).batches("train", args.batch, seed=0))
+    else:
+        with bundled_samples(cfg) as ds:
+            batch = next(ds.batches("train", args.batch, seed=0))
     out = {}
     for method, steps in ((cfg.diffusion.sampler, cfg.diffusion.sampler_steps), ("ddpm", None)):
         out[f"{method}{steps or cfg.diffusion.num_steps}"] = compare(
