@@ -385,12 +385,14 @@ def run(args) -> list[dict]:
             for _ in range(repeats):
                 if "jax" in prepared:
                     peaks["jax"].append(
-                        jax_peak_flop / timed(jax_peak, os.getpid(), args.max_foreign) / 1e9
+                        jax_peak_flop
+                        / timed(jax_peak, os.getpid(), args.max_foreign, args.tries)
+                        / 1e9
                     )
                 if peer is not None:
                     peaks["torch"].append(peer.ask(cmd="peak")["gflop_per_s"])
                 for impl, (once, _, _, pid) in prepared.items():
-                    times[impl].append(timed(once, pid, args.max_foreign))
+                    times[impl].append(timed(once, pid, args.max_foreign, args.tries))
             for impl, (_, compile_s, gflop, _) in prepared.items():
                 lib_peaks = peaks["jax" if impl == "jax" else "torch"]
                 res = record(impl, case, times[impl], compile_s, gflop, lib_peaks, c["batch"], meta)
@@ -443,7 +445,13 @@ def parse_args(argv=None):
         help="timed runs of predict-b256-ddpm100 (1; its torch calls take minutes, and "
         "torch.compile warms up with one call there, not two)",
     )
-    p.add_argument("--max-foreign", type=float, default=0.03)
+    p.add_argument(
+        "--max-foreign",
+        type=float,
+        default=0.03,
+        help="redo a run (>= 50 ms) while other processes use more than this CPU share (0.03)",
+    )
+    p.add_argument("--tries", type=int, default=8, help="runs at most, per timed run (8)")
     p.add_argument("--json", action="store_true", help="one JSON line per implementation and case")
     return p.parse_args(argv)
 
