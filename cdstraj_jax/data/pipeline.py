@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect as _inspect
+import math
 import os
 
 from cdstraj_jax.config import DataConfig
@@ -123,7 +124,7 @@ def _format_value(v) -> str:
     if isinstance(v, int):
         return f"{v:,}"
     if isinstance(v, float):
-        if v != v or v in (float("inf"), float("-inf")):
+        if not math.isfinite(v):
             return str(v)
         if v != 0 and (abs(v) >= 1e6 or abs(v) < 1e-3):
             return f"{v:.3e}"

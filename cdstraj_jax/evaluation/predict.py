@@ -76,6 +76,12 @@ def summarize_predictions(path: str | os.PathLike) -> dict:
     return out
 
 
+def _in_scene(a: np.ndarray, origin) -> np.ndarray:
+    """``[n, ..., 2]`` agent-frame points, metres, in the scene's frame; ``origin`` is the rows'
+    ``(origin_x, origin_y, rotation)``."""
+    return to_scene(a.reshape(len(a), -1, 2), *origin).reshape(a.shape)
+
+
 def _fsl(a: np.ndarray) -> pa.Array:
     n = a.shape[0]
     flat = np.ascontiguousarray(a, dtype=np.float32).reshape(n, -1)
@@ -134,6 +140,7 @@ def predict_run(
             point = point_fn(params, "mode")(out_b)[keep]  # what evaluate --ensemble scores
             out_b = ens.pool(out_b)
         mu = np.asarray(out_b.mu)[keep]
+        origin = (batch["origin_x"][keep], batch["origin_y"][keep], batch["rotation"][keep])
         cols = {
             "scene": batch["scene"][keep],
             "agent_id": batch["agent_id"][keep],
@@ -146,12 +153,7 @@ def predict_run(
             "mu": mu,
             "sigma": np.asarray(out_b.sigma)[keep],
             "rho": np.asarray(out_b.rho)[keep],
-            "mu_scene": to_scene(
-                mu.reshape(len(mu), -1, 2),
-                batch["origin_x"][keep],
-                batch["origin_y"][keep],
-                batch["rotation"][keep],
-            ).reshape(mu.shape),
+            "mu_scene": _in_scene(mu, origin),
         }
         if out_b.lat_log_probs is not None:
             cols["lat_probs"] = np.asarray(out_b.lat_probs)[keep]
@@ -162,17 +164,10 @@ def predict_run(
             )
             futures = np.asarray(futures)[keep]
             cols["target_samples"] = futures
-            cols["target_samples_scene"] = to_scene(
-                futures.reshape(len(futures), -1, 2),
-                batch["origin_x"][keep],
-                batch["origin_y"][keep],
-                batch["rotation"][keep],
-            ).reshape(futures.shape)
+            cols["target_samples_scene"] = _in_scene(futures, origin)
         if point is not None:
             cols["point"] = point
-            cols["point_scene"] = to_scene(
-                point, batch["origin_x"][keep], batch["origin_y"][keep], batch["rotation"][keep]
-            )
+            cols["point_scene"] = _in_scene(point, origin)
         for k, v in cols.items():
             parts.setdefault(k, []).append(v)
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
