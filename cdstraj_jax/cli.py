@@ -124,22 +124,69 @@ def cmd_train(args):
             return 128 + signal.Signals[summary["signal"]].value
 
 
+SAMPLER_CHOICES = ("ddpm", "ddpm_beta", "ddim")
+"""``--sampler`` (``diffusion.SAMPLER_NAMES``; spelled out so parsing imports no jax)."""
+SPACING_CHOICES = ("trailing", "leading", "linspace")
+"""``--spacing`` (``diffusion.TIMESTEP_SPACINGS``)."""
+
+
+def _sampling_kwargs(args) -> dict:
+    """The sampler value and ``K`` that the sampling flags ask for (see
+    :func:`_add_sampling_args`): ``None`` for what the run's own config should decide."""
+    flags = (args.sampler, args.inference_steps, args.eta, args.spacing)
+    sampler = None
+    if any(f is not None for f in flags):
+        from cdstraj_jax import diffusion
+
+        name = args.sampler or "ddim"
+        steps = args.inference_steps
+        if steps is None and name == "ddim":
+            steps = 10
+        try:
+            sampler = diffusion.sampler_from_name(
+                name, steps=steps, eta=args.eta or 0.0, spacing=args.spacing or "trailing"
+            )
+        except ValueError as e:
+            raise InputError(None, f"--sampler {name}: {e}") from None
+    return {"sampler": sampler, "num_units": args.units}
+
+
+def _add_sampling_args(q) -> None:
+    g = q.add_argument_group(
+        "sampling (with none of --sampler/--inference-steps/--eta/--spacing, the run's own "
+        "sampler from its config; with any, the others take the defaults shown)"
+    )
+    g.add_argument("--sampler", choices=SAMPLER_CHOICES, help="reverse sampler (default: ddim)")
+    g.add_argument(
+        "--inference-steps",
+        type=int,
+        help="reverse steps visited (default: 10 for ddim, every one of Γ for ddpm)",
+    )
+    g.add_argument("--eta", type=float, help="DDIM's η, 0 deterministic (default: 0)")
+    g.add_argument(
+        "--spacing",
+        choices=SPACING_CHOICES,
+        help="which steps a strided sampler visits (default: trailing)",
+    )
+    g.add_argument(
+        "--units",
+        type=int,
+        help="K diffusion units per neighbour (default: the run's diffusion.num_units)",
+    )
+
+
 def _prediction_kwargs(args) -> dict:
     """How ``evaluate`` and ``compare`` predict with a run (see :func:`_add_prediction_args`)."""
     return {
         "which": args.checkpoint,
         "seed": args.seed,
         "point": args.point,
-        "num_samples": args.samples,
-        "method": args.method,
-        "num_inference_steps": args.inference_steps,
+        **_sampling_kwargs(args),
     }
 
 
 def _add_prediction_args(q) -> None:
-    q.add_argument("--samples", type=int, help="K diffusion units per neighbour")
-    q.add_argument("--method", help="reverse sampler: ddpm, ddim, ...")
-    q.add_argument("--inference-steps", type=int, help="reverse steps")
+    _add_sampling_args(q)
     q.add_argument(
         "--point",
         default="mode",
@@ -208,6 +255,7 @@ def cmd_predict(args):
         seed=args.seed,
         overwrite=args.overwrite,
         target_samples=args.target_samples,
+        **_sampling_kwargs(args),
     )
     _show(args, summary)
 
@@ -224,6 +272,7 @@ def cmd_plot(args):
         seed=args.seed,
         which=args.checkpoint,
         overwrite=args.overwrite,
+        **_sampling_kwargs(args),
     ):
         print(path)
 
@@ -412,6 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="also write K futures of each target drawn from its predicted maneuver mixture",
     )
+    _add_sampling_args(pr)
     pr.set_defaults(func=cmd_predict)
 
     pl = sub.add_parser("plot", help="scene PNGs of a run's predictions and its training curves")
@@ -419,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="directory for the PNGs")
     pl.add_argument("--num", type=int, default=4, help="scenes to draw")
     pl.add_argument("--overwrite", action="store_true", help="replace figures in --out")
+    _add_sampling_args(pl)
     pl.set_defaults(func=cmd_plot)
 
     d = sub.add_parser("demo", help="the main job on the bundled data")

@@ -365,9 +365,15 @@ def plot_run(
     seed: int = 0,
     which: str = "best",
     overwrite: bool = False,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
 ) -> list[str]:
     """Scene PNGs of a run's predictions on ``num`` samples of ``split``, and its training
     curves; returns the written paths.
+
+    ``schedule``, ``sampler`` and ``num_units`` say how the units are sampled
+    (:func:`~cdstraj_jax.evaluation.evaluate.sampling`; ``None``: the run's own).
 
     A directory ``out_dir`` that already holds PNGs is refused unless ``overwrite``, in which
     case the figures of the same names are replaced (others are left).
@@ -382,7 +388,7 @@ def plot_run(
 
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation import ensemble as ens
-    from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn
+    from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn, sampling
     from cdstraj_jax.models import cdstraj as model
 
     out_dir = Path(out_dir)
@@ -392,6 +398,8 @@ def plot_run(
     # samples windowed for another model would be drawn under the wrong time axis, or fail
     # deep inside the network: refused up front, as evaluate and predict refuse them
     cfg, params, _ = load_predictor(workdir, which=which, data=ds)
+    schedule, sampler, num_units = sampling(cfg, schedule, sampler, num_units)
+    how = dict(schedule=schedule, sampler=sampler, num_units=num_units, return_units=True)
     arrays = ds.load(split)
     if len(arrays["agent_id"]) == 0:
         raise InputError(data_dir, f"split '{split}' has no samples")
@@ -401,7 +409,7 @@ def plot_run(
     batch["sample_mask"] = np.ones(len(idx), bool)
     extra: dict = {}
     if isinstance(params, ens.Ensemble):
-        stacked = ens.predict_members(params, batch, jax.random.key(seed), return_units=True)
+        stacked = ens.predict_members(params, batch, jax.random.key(seed), **how)
         out = ens.pool(stacked)
         points = point_fn(params, "mode")(stacked)  # what evaluate --ensemble scores
         # every member's K units of a neighbour, member-major:
@@ -415,7 +423,7 @@ def plot_run(
         names = [f"{Path(r).name}: {n}" for r in params.runs for n in mode_names(m)]
         extra = {"names": names, "legend_modes": m}
     else:
-        out = model.predict(params, batch, jax.random.key(seed), return_units=True)
+        out = model.predict(params, batch, jax.random.key(seed), **how)
         points = units_all = pred_mask = None
         if out.nbr_units is not None:
             units_all, pred_mask = np.asarray(out.nbr_units), np.asarray(out.nbr_pred_mask)

@@ -1,6 +1,8 @@
 """Characterized-diffusion core: noise schedules, forward process and K-sample reverse sampling.
 
-Everything here is a pure function of arrays, independent of the model; see
+Everything here is a pure function of arrays or a frozen PyTree value (a schedule, a sampler),
+independent of the rest of the package, which it does not import; errors are plain
+``ValueError``/``TypeError``; see
 ``docs/architecture.md`` ("Diffusion core") for the mapping from the paper's equations to code.
 """
 
@@ -17,18 +19,17 @@ from cdstraj_jax.diffusion.process import (
     prediction_target,
     q_sample,
 )
-from cdstraj_jax.diffusion.sampling import (
-    SAMPLERS,
+from cdstraj_jax.diffusion.samplers import (
+    DDIM,
+    DDPM,
+    SAMPLER_NAMES,
     TIMESTEP_SPACINGS,
     Sampler,
     affine_update,
-    ddim_sampler,
-    ddpm_sampler,
     inference_timesteps,
-    register_sampler,
-    sample,
-    standard_normal,
+    sampler_from_name,
 )
+from cdstraj_jax.diffusion.sampling import sample, standard_normal
 from cdstraj_jax.diffusion.schedules import (
     BETA_SCHEDULES,
     Schedule,
@@ -44,15 +45,15 @@ from cdstraj_jax.diffusion.schedules import (
 __all__ = [
     "BETA_SCHEDULES",
     "PREDICTIONS",
-    "SAMPLERS",
+    "DDIM",
+    "DDPM",
+    "SAMPLER_NAMES",
     "Sampler",
     "Schedule",
     "affine_update",
     "as_eps",
     "clip_denoised",
     "cosine_betas",
-    "ddim_sampler",
-    "ddpm_sampler",
     "denoising_loss",
     "eps_from_prediction",
     "eps_loss",
@@ -67,8 +68,8 @@ __all__ = [
     "q_sample",
     "quadratic_betas",
     "register_beta_schedule",
-    "register_sampler",
     "sample",
+    "sampler_from_name",
     "schedule_from_betas",
     "sigmoid_betas",
     "standard_normal",

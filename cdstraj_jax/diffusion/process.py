@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 
 from cdstraj_jax.diffusion.schedules import Schedule
-from cdstraj_jax.errors import InputError
 
 __all__ = [
     "PREDICTIONS",
@@ -92,7 +91,7 @@ def predict_x0(schedule: Schedule, x_t: jax.Array, t: jax.Array, eps: jax.Array)
 
 def _check_prediction(prediction: str) -> None:
     if prediction not in PREDICTIONS:
-        raise InputError(None, f"unknown prediction {prediction!r}; known: {list(PREDICTIONS)}")
+        raise ValueError(f"unknown prediction {prediction!r}; known: {list(PREDICTIONS)}")
 
 
 def prediction_target(
@@ -115,7 +114,7 @@ def prediction_target(
         The target, same shape as ``x0``.
 
     Raises:
-        InputError: on an unknown ``prediction``.
+        ValueError: on an unknown ``prediction``.
     """
     _check_prediction(prediction)
     if prediction == "eps":
@@ -148,7 +147,7 @@ def eps_from_prediction(
         ``ε̂``, same shape as ``x_t``.
 
     Raises:
-        InputError: on an unknown ``prediction``.
+        ValueError: on an unknown ``prediction``.
     """
     _check_prediction(prediction)
     if prediction == "eps":
@@ -183,7 +182,7 @@ def as_eps(fn: Callable, schedule: Schedule, prediction: str) -> Callable:
         the sampler's jit cache still hits across calls).
 
     Raises:
-        InputError: on an unknown ``prediction``.
+        ValueError: on an unknown ``prediction``.
     """
     _check_prediction(prediction)
     if prediction == "eps":
@@ -294,7 +293,7 @@ def denoising_loss(
         The scalar loss (0 when the mask is all false).
 
     Raises:
-        InputError: on an unknown ``prediction`` (from :func:`prediction_target`).
+        ValueError: on an unknown ``prediction`` (from :func:`prediction_target`).
     """
     key_t, key_eps = jax.random.split(key)
     t = jax.random.randint(key_t, (x0.shape[0],), 0, schedule.num_steps, dtype=jnp.int32)

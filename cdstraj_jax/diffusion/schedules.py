@@ -24,8 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cdstraj_jax.errors import InputError
-
 __all__ = [
     "BETA_SCHEDULES",
     "Schedule",
@@ -42,6 +40,7 @@ _DATA_FIELDS = (
     "betas",
     "alphas",
     "alpha_bars",
+    "log_alpha_bars",
     "alpha_bars_prev",
     "sqrt_alpha_bars",
     "sqrt_one_minus_alpha_bars",
@@ -63,6 +62,9 @@ class Schedule:
         betas: ``β_t``, the forward noise variance of step ``t``.
         alphas: ``α_t = 1 − β_t``.
         alpha_bars: ``ᾱ_t = ∏_{s=0}^{t} α_s``, so ``q(x_t | x_0) = N(√ᾱ_t x_0, (1 − ᾱ_t) I)``.
+            Every other array is derived from :attr:`log_alpha_bars`, its one source.
+        log_alpha_bars: ``log ᾱ_t = Σ_{s≤t} log(1 − β_s)``, which the samplers read (so that
+            ``1 − ᾱ_t/ᾱ_p = −expm1(log ᾱ_t − log ᾱ_p)`` keeps full accuracy).
         alpha_bars_prev: ``ᾱ_{t−1}``, with ``ᾱ_{−1} = 1`` (the clean data).
         sqrt_alpha_bars: ``√ᾱ_t``.
         sqrt_one_minus_alpha_bars: ``√(1 − ᾱ_t)``.
@@ -78,6 +80,7 @@ class Schedule:
     betas: jax.Array
     alphas: jax.Array
     alpha_bars: jax.Array
+    log_alpha_bars: jax.Array
     alpha_bars_prev: jax.Array
     sqrt_alpha_bars: jax.Array
     sqrt_one_minus_alpha_bars: jax.Array
@@ -158,10 +161,10 @@ def register_beta_schedule(name: str, fn: Callable[..., Any], *, overwrite: bool
         overwrite: allow replacing an existing entry.
 
     Raises:
-        InputError: if ``name`` is taken and ``overwrite`` is false.
+        ValueError: if ``name`` is taken and ``overwrite`` is false.
     """
     if name in BETA_SCHEDULES and not overwrite:
-        raise InputError(None, f"beta schedule {name!r} is already registered")
+        raise ValueError(f"beta schedule {name!r} is already registered")
     BETA_SCHEDULES[name] = fn
 
 
@@ -173,7 +176,8 @@ def register_beta_schedule(name: str, fn: Callable[..., Any], *, overwrite: bool
 def _derive(betas, xp, dtype) -> dict[str, Any]:
     """All Schedule arrays from ``betas`` with array namespace ``xp`` (numpy or jax.numpy)."""
     alphas = 1.0 - betas
-    alpha_bars = xp.cumprod(alphas)
+    log_alpha_bars = xp.cumsum(xp.log1p(-betas))  # the one source of ᾱ
+    alpha_bars = xp.exp(log_alpha_bars)
     alpha_bars_prev = xp.concatenate([xp.ones((1,), dtype=alpha_bars.dtype), alpha_bars[:-1]])
     one_minus = 1.0 - alpha_bars
     post_var = betas * (1.0 - alpha_bars_prev) / one_minus
@@ -184,6 +188,7 @@ def _derive(betas, xp, dtype) -> dict[str, Any]:
         "betas": betas,
         "alphas": alphas,
         "alpha_bars": alpha_bars,
+        "log_alpha_bars": log_alpha_bars,
         "alpha_bars_prev": alpha_bars_prev,
         "sqrt_alpha_bars": xp.sqrt(alpha_bars),
         "sqrt_one_minus_alpha_bars": xp.sqrt(one_minus),
@@ -210,7 +215,7 @@ def schedule_from_betas(betas, *, dtype=jnp.float32) -> Schedule:
         The schedule with ``num_steps = Γ``.
 
     Raises:
-        InputError: if concrete betas are not 1-D, empty, non-finite or outside (0, 1].
+        ValueError: if concrete betas are not 1-D, empty, non-finite or outside (0, 1].
     """
     try:
         b = np.asarray(betas, dtype=np.float64)
@@ -219,13 +224,13 @@ def schedule_from_betas(betas, *, dtype=jnp.float32) -> Schedule:
     if b is None:  # traced
         b = jnp.asarray(betas)
         if b.ndim != 1 or b.shape[0] < 1:
-            raise InputError(None, f"betas must be a non-empty 1-D array, got shape {b.shape}")
+            raise ValueError(f"betas must be a non-empty 1-D array, got shape {b.shape}")
         return Schedule(**_derive(b, jnp, dtype), num_steps=int(b.shape[0]))
     if b.ndim != 1 or b.shape[0] < 1:
-        raise InputError(None, f"betas must be a non-empty 1-D array, got shape {b.shape}")
+        raise ValueError(f"betas must be a non-empty 1-D array, got shape {b.shape}")
     if not np.all(np.isfinite(b)) or np.any(b <= 0.0) or np.any(b > 1.0):
         bad = b[~(np.isfinite(b) & (b > 0.0) & (b <= 1.0))][0]
-        raise InputError(None, f"betas must lie in (0, 1], got {bad!r}")
+        raise ValueError(f"betas must lie in (0, 1], got {bad!r}")
     return Schedule(**_derive(b, np, dtype), num_steps=int(b.shape[0]))
 
 
@@ -254,31 +259,31 @@ def make_schedule(
         The schedule.
 
     Raises:
-        InputError: on an unknown kind, bad parameters or inconsistent ``num_steps``.
+        ValueError: on an unknown kind, bad parameters or inconsistent ``num_steps``.
     """
     if not isinstance(kind, str):
         # e.g. a whole config passed for its diffusion.schedule: name the type, not its repr
-        raise InputError(None, f"schedule kind must be a name (str), got {type(kind).__name__}")
+        raise TypeError(f"schedule kind must be a name (str), got {type(kind).__name__}")
     if betas is not None:
         if kind not in ("custom", "linear"):
-            raise InputError(None, f"betas= given with kind={kind!r}; use kind='custom'")
+            raise ValueError(f"betas= given with kind={kind!r}; use kind='custom'")
         if kw:
-            raise InputError(None, f"betas= takes no schedule parameters, got {sorted(kw)}")
+            raise ValueError(f"betas= takes no schedule parameters, got {sorted(kw)}")
         sched = schedule_from_betas(betas, dtype=dtype)
         if num_steps is not None and num_steps != sched.num_steps:
-            raise InputError(None, f"num_steps={num_steps} but betas has {sched.num_steps} entries")
+            raise ValueError(f"num_steps={num_steps} but betas has {sched.num_steps} entries")
         return sched
     if kind == "custom":
-        raise InputError(None, "kind='custom' needs betas=")
+        raise ValueError("kind='custom' needs betas=")
     if kind not in BETA_SCHEDULES:
-        raise InputError(
-            None, f"unknown schedule kind {kind!r}; known: {sorted(BETA_SCHEDULES)} or 'custom'"
+        raise ValueError(
+            f"unknown schedule kind {kind!r}; known: {sorted(BETA_SCHEDULES)} or 'custom'"
         )
     n = 100 if num_steps is None else num_steps
     if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-        raise InputError(None, f"num_steps must be a positive int, got {num_steps!r}")
+        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
     try:
         b = BETA_SCHEDULES[kind](int(n), **kw)
     except TypeError as e:
-        raise InputError(None, f"bad parameters for schedule {kind!r}: {e}") from None
+        raise ValueError(f"bad parameters for schedule {kind!r}: {e}") from None
     return schedule_from_betas(b, dtype=dtype)

@@ -38,12 +38,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cdstraj_jax.config import Config
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.models import cdstraj as model
-
-SHARED_SECTIONS = ("data", "model", "diffusion")
-"""The config sections every member must share: what the network and its inputs are."""
+from cdstraj_jax.models.cdstraj import merge_static, split_static
 
 STRATEGIES = ("vmap", "map")
 """How :func:`predict_members` maps over the members: ``jax.vmap`` or ``jax.lax.map``."""
@@ -58,9 +55,8 @@ class Ensemble:
     """The members of an ensemble, stacked (a PyTree).
 
     Attributes:
-        params: :class:`~cdstraj_jax.models.cdstraj.Params` whose leaves are ``[E, ...]``;
-            its config holds the members' shared :data:`SHARED_SECTIONS` and the default
-            ``train`` section and name.
+        params: :class:`~cdstraj_jax.models.cdstraj.Params` whose leaves are ``[E, ...]``,
+            of the members' one architecture.
         runs: the members' workdirs, in member order (static metadata).
     """
 
@@ -73,8 +69,9 @@ class Ensemble:
         return len(self.runs)
 
     @property
-    def config(self) -> Config:
-        return self.params.config
+    def arch(self) -> model.Architecture:
+        """The members' architecture."""
+        return self.params.arch
 
 
 def stack(members: Sequence[model.Params], runs: Sequence[str | os.PathLike]) -> Ensemble:
@@ -85,35 +82,36 @@ def stack(members: Sequence[model.Params], runs: Sequence[str | os.PathLike]) ->
         runs: their workdirs, for the record and for error messages.
 
     Raises:
-        InputError: fewer than two members, or a member whose data, model or diffusion
-            config differs from the first member's (named by section and key).
+        InputError: fewer than two members, or a member of another architecture (named by
+            the first field that differs).
     """
     runs = tuple(os.fspath(r) for r in runs)
     if len(members) < 2 or len(members) != len(runs):
         raise InputError(None, f"an ensemble needs two runs or more, got {len(members)}")
-    first = members[0].config
+    first = members[0].arch
     for p, run in zip(members[1:], runs[1:], strict=True):
-        for section in SHARED_SECTIONS:
-            a, b = getattr(first, section), getattr(p.config, section)
-            if a != b:
-                key = next(
-                    f.name
-                    for f in dataclasses.fields(a)
-                    if getattr(a, f.name) != getattr(b, f.name)
-                )
-                raise InputError(
-                    run,
-                    f"{section}.{key} = {getattr(b, key)!r}, but the ensemble's first run "
-                    f"{runs[0]} has {getattr(a, key)!r}: members must share the "
-                    f"{', '.join(SHARED_SECTIONS)} config",
-                )
-    # The members differ only in ``train`` (seed, init_from, ...) and name, which inference
-    # never reads. Dropping them from the static config makes every ensemble of one
-    # architecture and size the same program, whichever runs it holds.
-    shared = Config(**{s: getattr(first, s) for s in SHARED_SECTIONS})
-    states = [p.state for p in members]
-    stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
-    return Ensemble(params=model.Params(state=stacked, config=shared), runs=runs)
+        if p.arch != first:
+            key, a, b = _first_difference(first, p.arch)
+            raise InputError(
+                run,
+                f"{key} = {b!r}, but the ensemble's first run {runs[0]} has {a!r}: members "
+                "must share one architecture",
+            )
+    # Params carry only the architecture as static metadata, so every ensemble of one
+    # architecture and size is the same program, whichever runs (seeds, recipes) it holds.
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *[p.state for p in members])
+    return Ensemble(params=model.Params(state=stacked, arch=first), runs=runs)
+
+
+def _first_difference(a, b, prefix: str = "") -> tuple[str, object, object]:
+    """The dotted name and the two values of the first field where dataclasses differ."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if x != y:
+            if dataclasses.is_dataclass(x):
+                return _first_difference(x, y, f"{prefix}{f.name}.")
+            return f"{prefix}{f.name}", x, y
+    raise AssertionError("no difference")
 
 
 def default_strategy() -> str:
@@ -125,17 +123,19 @@ def default_strategy() -> str:
 
 @functools.partial(
     jax.jit,
-    static_argnames=(
-        "num_samples",
-        "method",
-        "num_inference_steps",
-        "eta",
-        "return_units",
-        "strategy",
-    ),
+    static_argnames=("sampler_static", "num_units", "return_units", "strategy"),
 )
 def _predict_members(
-    params, batch, key, *, num_samples, method, num_inference_steps, eta, return_units, strategy
+    params,
+    batch,
+    key,
+    schedule,
+    sampler_dynamic,
+    *,
+    sampler_static,
+    num_units,
+    return_units,
+    strategy,
 ):
     TRACE_COUNTS["predict_members"] += 1
     one = functools.partial(
@@ -143,10 +143,9 @@ def _predict_members(
         batch=batch,
         key=key,
         train=False,
-        num_samples=num_samples,
-        method=method,
-        num_inference_steps=num_inference_steps,
-        eta=eta,
+        schedule=schedule,
+        sampler=merge_static(sampler_dynamic, sampler_static),
+        num_units=num_units,
         return_units=return_units,
     )
     if strategy == "map":
@@ -159,16 +158,16 @@ def predict_members(
     batch: dict,
     key: jax.Array,
     *,
-    num_samples: int | None = None,
-    method: str | None = None,
-    num_inference_steps: int | None = None,
-    eta: float | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
     return_units: bool = False,
     strategy: str | None = None,
 ) -> model.Outputs:
     """Every member's prediction of ``batch``, in one jitted program.
 
-    Arguments as :func:`cdstraj_jax.models.cdstraj.predict`; every member uses ``key``.
+    Arguments as :func:`cdstraj_jax.models.cdstraj.predict`; every member uses ``key`` and
+    the same schedule and sampler.
     ``strategy`` is a :data:`STRATEGIES` entry (``None``: :func:`default_strategy`); it
     changes the speed, not the predictions.
 
@@ -181,14 +180,15 @@ def predict_members(
         raise ValueError(f"strategy {strategy!r}: one of {', '.join(STRATEGIES)}")
     # Only the parameters are traced: the members' names are not part of the program, so
     # another ensemble of the same architecture and size reuses the compilation.
+    sampler_dynamic, sampler_static = split_static(sampler)
     return _predict_members(
         ensemble.params,
         model.model_inputs(batch),
         key,
-        num_samples=num_samples,
-        method=method,
-        num_inference_steps=num_inference_steps,
-        eta=None if eta is None else float(eta),
+        schedule,
+        sampler_dynamic,
+        sampler_static=sampler_static,
+        num_units=None if num_units is None else int(num_units),
         return_units=return_units,
         strategy=strategy,
     )

@@ -58,6 +58,33 @@ POINTS = {"mode": best_mode, "mean": mixture_mean}
 """The point predictions RMSE/ADE/FDE can score (``point=``)."""
 
 
+def sampling(cfg: Config, schedule=None, sampler=None, num_units: int | None = None) -> tuple:
+    """``(schedule, sampler, num_units)`` with each ``None`` replaced by the run's own: its
+    config's schedule (:func:`~cdstraj_jax.models.cdstraj.default_schedule`), sampler
+    (:func:`~cdstraj_jax.models.cdstraj.default_sampler`) and ``diffusion.num_units``.
+
+    Raises:
+        InputError: a sampler with more steps than the run's ``Γ``, or a schedule of
+            another ``Γ``, or ``num_units < 1``.
+    """
+    num_steps = cfg.diffusion.num_steps
+    schedule = model.default_schedule(cfg) if schedule is None else schedule
+    sampler = model.default_sampler(cfg) if sampler is None else sampler
+    num_units = cfg.diffusion.num_units if num_units is None else num_units
+    if schedule.num_steps != num_steps:
+        raise InputError(
+            None,
+            f"the schedule has {schedule.num_steps} steps; the run was trained with {num_steps}",
+        )
+    try:
+        sampler.timesteps(num_steps)
+    except ValueError as e:
+        raise InputError(None, f"--inference-steps: {e}") from None
+    if isinstance(num_units, bool) or not isinstance(num_units, int | np.integer) or num_units < 1:
+        raise InputError(None, f"--units must be a positive integer, got {num_units!r}")
+    return schedule, sampler, int(num_units)
+
+
 def point_fn(params, point: str):
     """The function from :func:`predicted_batches`' outputs to the ``[B, F, 2]`` point that
     ``point`` (a key of :data:`POINTS`) scores: one model's, or for an
@@ -74,9 +101,9 @@ def predicted_batches(
     split: str,
     key: jax.Array,
     *,
-    num_samples: int | None = None,
-    method: str | None = None,
-    num_inference_steps: int | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
     batch_size: int | None = None,
     max_batches: int | None = None,
     progress: bool = False,
@@ -89,6 +116,7 @@ def predicted_batches(
     :class:`~cdstraj_jax.evaluation.ensemble.Ensemble` the outputs are the members', stacked
     (:func:`~cdstraj_jax.evaluation.ensemble.predict_members`).
     """
+    schedule, sampler, num_units = sampling(cfg, schedule, sampler, num_units)
     bs = batch_size or cfg.train.eval_batch_size
     predict = ens.predict_members if isinstance(params, ens.Ensemble) else model.predict
     batches = ds.batches(split, bs, shuffle=False, pad=True)
@@ -104,9 +132,9 @@ def predicted_batches(
             params,
             batch,
             jax.random.fold_in(key, i),
-            num_samples=num_samples,
-            method=method,
-            num_inference_steps=num_inference_steps,
+            schedule=schedule,
+            sampler=sampler,
+            num_units=num_units,
             # an ensemble reports no neighbour metrics (module docstring), so keeps no units
             return_units=predict is model.predict,
         )
@@ -121,9 +149,9 @@ def evaluate_points(
     key: jax.Array,
     points: tuple[str, ...] = ("mode",),
     *,
-    num_samples: int | None = None,
-    method: str | None = None,
-    num_inference_steps: int | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
     batch_size: int | None = None,
     max_batches: int | None = None,
     nested: bool = False,
@@ -140,7 +168,8 @@ def evaluate_points(
             (scored by its mean point and pooled mixture; no neighbour metrics).
         key: split per batch by ``fold_in``; the same key gives the same metrics.
         points: the point predictions to score, keys of :data:`POINTS`.
-        num_samples, method, num_inference_steps: the diffusion's K, sampler and steps.
+        schedule, sampler, num_units: how the diffusion samples (:func:`sampling`; ``None``:
+            the run's own).
         nested: the full nested results (:meth:`MetricAccumulator.result`); otherwise flat
             dicts for logging (``rmse_1s_m`` … ``rmse_5s_m``, ``rmse_mean_m``, ``nll``, ...).
 
@@ -164,9 +193,9 @@ def evaluate_points(
         cfg,
         split,
         key,
-        num_samples=num_samples,
-        method=method,
-        num_inference_steps=num_inference_steps,
+        schedule=schedule,
+        sampler=sampler,
+        num_units=num_units,
         batch_size=batch_size,
         max_batches=max_batches,
         progress=progress,
@@ -220,7 +249,7 @@ def evaluate_params(
 
     Args:
         point: the point prediction scored by RMSE/ADE/FDE, a key of :data:`POINTS`.
-        **kwargs: ``num_samples``, ``method``, ``num_inference_steps``, ``batch_size``,
+        **kwargs: ``schedule``, ``sampler``, ``num_units``, ``batch_size``,
             ``max_batches`` and ``nested``, as :func:`evaluate_points` takes them.
 
     Raises:
@@ -357,9 +386,9 @@ def evaluate_run(
     *,
     which: str = "best",
     baseline: str | None = None,
-    num_samples: int | None = None,
-    method: str | None = None,
-    num_inference_steps: int | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
     seed: int = 0,
     point: str = "mode",
     points: tuple[str, ...] | None = None,
@@ -391,9 +420,9 @@ def evaluate_run(
         jax.random.key(seed),
         (point,) if points is None else tuple(points),
         nested=True,
-        num_samples=num_samples,
-        method=method,
-        num_inference_steps=num_inference_steps,
+        schedule=schedule,
+        sampler=sampler,
+        num_units=num_units,
         progress=progress,
     )
     results = {
@@ -418,9 +447,9 @@ def predictor_errors(
     which: str = "best",
     seed: int = 0,
     point: str = "mode",
-    num_samples: int | None = None,
-    method: str | None = None,
-    num_inference_steps: int | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
 ):
     """Per-window errors (:class:`~cdstraj_jax.evaluation.significance.PointErrors`) of a
     predictor: a physics baseline's name (``cv``, ``ca``), a training run's workdir, or a
@@ -453,9 +482,9 @@ def predictor_errors(
         cfg,
         split,
         jax.random.key(seed),
-        num_samples=num_samples,
-        method=method,
-        num_inference_steps=num_inference_steps,
+        schedule=schedule,
+        sampler=sampler,
+        num_units=num_units,
     )
     fn = point_fn(params, point)
     return collect_errors((b, fn(out)) for b, out in batches)
@@ -482,8 +511,8 @@ def compare_predictors(
         resamples, bootstrap_seed, level: the bootstrap's resamples, seed and coverage.
         ensemble: ``a``'s runs are one ensemble (:func:`load_predictor`), not a group
             whose RMSEs are averaged.
-        **predict_kwargs: ``which``, ``seed``, ``point``, ``num_samples``, ``method`` and
-            ``num_inference_steps`` of :func:`predictor_errors`, for the runs.
+        **predict_kwargs: ``which``, ``seed``, ``point``, ``schedule``, ``sampler`` and
+            ``num_units`` of :func:`predictor_errors`, for the runs.
     """
     from cdstraj_jax.evaluation.significance import compare
 

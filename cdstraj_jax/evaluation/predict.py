@@ -97,7 +97,9 @@ def predict_run(
     which: str = "best",
     seed: int = 0,
     batch_size: int | None = None,
-    num_samples: int | None = None,
+    schedule=None,
+    sampler=None,
+    num_units: int | None = None,
     overwrite: bool = False,
     target_samples: int = 0,
 ) -> dict:
@@ -108,6 +110,8 @@ def predict_run(
             (module docstring).
         seed: batch ``i`` is predicted with ``fold_in(key(seed), i)``, as ``cdstraj evaluate``
             predicts it, so the rows are the predictions it scores.
+        schedule, sampler, num_units: how the neighbours' units are sampled
+            (:func:`~cdstraj_jax.evaluation.evaluate.sampling`; ``None``: the run's own).
         overwrite: replace an existing ``out`` (else it is refused before any work).
         target_samples: ``K`` futures of each target drawn from its predicted mixture
             (:func:`~cdstraj_jax.models.mixture.sample_trajectories`), written as
@@ -130,7 +134,9 @@ def predict_run(
             cfg,
             split,
             jax.random.key(seed),
-            num_samples=num_samples,
+            schedule=schedule,
+            sampler=sampler,
+            num_units=num_units,
             batch_size=batch_size,
         )
     ):

@@ -1,36 +1,43 @@
 """The CDSTraj network (Flax NNX modules behind a functional ``init`` / ``apply`` / ``predict``)."""
 
 from cdstraj_jax.models.cdstraj import (
-    CDSTraj,
-    Outputs,
     Params,
     apply,
+    architecture,
     build,
-    constant_velocity,
+    default_sampler,
+    default_sampling,
+    default_schedule,
     graphdef,
     init,
-    make_schedule,
     model_inputs,
     module,
     param_count,
     predict,
 )
 from cdstraj_jax.models.decoder import NUM_LAT, NUM_LON, NUM_MODES, mode_index, mode_onehots
+from cdstraj_jax.models.geometry import constant_velocity
 from cdstraj_jax.models.mixture import sample_trajectories
+from cdstraj_jax.models.network import Architecture, CDSTraj
+from cdstraj_jax.models.outputs import Outputs
 
 __all__ = [
     "NUM_LAT",
     "NUM_LON",
     "NUM_MODES",
+    "Architecture",
     "CDSTraj",
     "Outputs",
     "Params",
     "apply",
+    "architecture",
     "build",
     "constant_velocity",
+    "default_sampler",
+    "default_sampling",
+    "default_schedule",
     "graphdef",
     "init",
-    "make_schedule",
     "mode_index",
     "mode_onehots",
     "model_inputs",

@@ -168,13 +168,24 @@ def make_train_step(
     ``fold_in(base_key, state.step)``.
     """
     loss_fn = make_loss_fn(cfg, stage)
+    schedule = model.default_schedule(cfg)
+    sampler = model.default_sampler(cfg)
+    train_units = cfg.diffusion.train_units
 
     def step(state: TrainState, batch: dict, base_key: jax.Array):
         TRACE_COUNTS["train_step"] += 1
         key = jax.random.fold_in(base_key, state.step)
 
         def objective(params):
-            out = model.apply(params, batch, key=key, train=True)
+            out = model.apply(
+                params,
+                batch,
+                key=key,
+                train=True,
+                schedule=schedule,
+                sampler=sampler,
+                num_units=train_units,
+            )
             return loss_fn(out, batch)
 
         (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
@@ -300,7 +311,7 @@ def init_from_run(
     if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(
         want
     ) != jax.tree.leaves(got):
-        diff = config_diff(to_dict(pre.config.model), to_dict(state.params.config.model))
+        diff = config_diff(to_dict(pre.arch.model), to_dict(state.params.arch.model))
         raise InputError(
             workdir,
             f"train.init_from: its parameters do not fit this model (model config differs: {diff})",
@@ -310,7 +321,7 @@ def init_from_run(
         step=state.step,
         params=params,
         opt_state=optimizer.init(params),
-        ema=_ema_init(state.params.config, params),
+        ema=None if state.ema is None else jax.tree.map(jnp.copy, params),
     )
 
 
@@ -790,7 +801,7 @@ def _train(
                         cfg,
                         "val",
                         jax.random.fold_in(val_key, epoch),
-                        num_samples=tc.val_num_units,
+                        num_units=tc.val_num_units,
                         max_batches=tc.val_max_batches,
                     )
                     rec = {"kind": "epoch", "step": step_i, "epoch": epoch, "stage": stage}
