@@ -15,7 +15,6 @@ from cdstraj_jax.diffusion import (
     register_beta_schedule,
     schedule_from_betas,
 )
-from cdstraj_jax.errors import InputError
 
 KINDS = ("linear", "cosine", "quadratic", "sigmoid")
 
@@ -124,7 +123,7 @@ def test_kwargs_and_dtype():
 def test_is_pytree_with_static_num_steps():
     s = make_schedule("linear", 8)
     leaves, treedef = jax.tree_util.tree_flatten(s)
-    assert len(leaves) == 10 and all(leaf.shape == (8,) for leaf in leaves)
+    assert len(leaves) == 11 and all(leaf.shape == (8,) for leaf in leaves)
     s2 = jax.tree_util.tree_unflatten(treedef, leaves)
     assert isinstance(s2, Schedule) and s2.num_steps == 8
 
@@ -157,7 +156,7 @@ def test_register_beta_schedule():
     try:
         s = make_schedule(name, 4, beta=0.5)
         np.testing.assert_allclose(np.asarray(s.alpha_bars), 0.5 ** np.arange(1, 5), rtol=1e-6)
-        with pytest.raises(InputError, match="already registered"):
+        with pytest.raises((ValueError, TypeError), match="already registered"):
             register_beta_schedule(name, lambda n: np.full(n, 0.1))
     finally:
         BETA_SCHEDULES.pop(name)
@@ -180,5 +179,5 @@ def test_register_beta_schedule():
     ],
 )
 def test_errors(args, kwargs, match):
-    with pytest.raises(InputError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):
         make_schedule(*args, **kwargs)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cdstraj_jax.evaluation.baselines import constant_acceleration, constant_velocity
@@ -15,6 +15,7 @@ def test_horizon_steps_at_5hz():
     assert horizon_steps(5.0, 25) == {"1s": 4, "2s": 9, "3s": 14, "4s": 19, "5s": 24}
 
 
+@settings(deadline=None)  # the CV baseline is the model's jitted base: its first call compiles
 @given(
     v=st.tuples(st.floats(-40, 40), st.floats(-5, 5)),
     a=st.tuples(st.floats(-4, 4), st.floats(-1, 1)),
@@ -26,7 +27,7 @@ def test_baselines_are_exact_on_their_own_motion(v, a):
     cv_path = tau[:, None] * v
     ca_path = tau[:, None] * v + 0.5 * tau[:, None] ** 2 * a
     np.testing.assert_allclose(
-        constant_velocity(cv_path[None, :16], 25, dt)[0], cv_path[16:], atol=1e-3
+        constant_velocity(cv_path[None, :16], 25)[0], cv_path[16:], atol=1e-3
     )
     np.testing.assert_allclose(
         constant_acceleration(ca_path[None, :16], 25, dt)[0], ca_path[16:], atol=2e-3

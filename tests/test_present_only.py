@@ -1,6 +1,6 @@
 """Only the present agents are encoded and diffused: the same numbers as every padded slot.
 
-``cdstraj.present_units`` (the K units of the present neighbours, chunk by chunk in a
+``geometry.present_units`` (the K units of the present neighbours, chunk by chunk in a
 ``while`` loop) and ``encoders.present_rows`` (the encoder LSTM on the present agents' chunks,
 a ``scan`` of ``cond``) against running every slot, with no, some and all slots present; and
 the gradient through ``present_rows``.
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from cdstraj_jax.models import cdstraj, encoders
+from cdstraj_jax.models import encoders, geometry
 
 
 def _units_of(key, prep):
@@ -29,7 +29,7 @@ def test_present_units_equal_every_slot(fraction):
     valid = jnp.asarray(rng.random((b, m)) < fraction)
     keys = jax.random.split(jax.random.key(0), b * m).reshape(b, m)
     prep = {"c": jnp.asarray(rng.standard_normal((b, m, 2)), jnp.float32)}
-    got = jax.jit(lambda kk, p, v: cdstraj.present_units(_units_of, kk, p, v, k, (5, 2)))(
+    got = jax.jit(lambda kk, p, v: geometry.present_units(_units_of, kk, p, v, k, (5, 2)))(
         keys, prep, valid
     )
     dense = jax.vmap(jax.vmap(_units_of))(keys, prep)
@@ -38,10 +38,10 @@ def test_present_units_equal_every_slot(fraction):
 
 
 def test_diffusion_chunk_sizes():
-    assert cdstraj.diffusion_chunk(16, 20) == 4  # a quarter of one sample's slots
-    assert cdstraj.diffusion_chunk(4096, 20) == cdstraj.DIFFUSION_CHUNK_ROWS // 20
-    assert cdstraj.diffusion_chunk(1, 20) == 1
-    assert cdstraj.diffusion_chunk(4096, 4096) == 1
+    assert geometry.diffusion_chunk(16, 20) == 4  # a quarter of one sample's slots
+    assert geometry.diffusion_chunk(4096, 20) == geometry.DIFFUSION_CHUNK_ROWS // 20
+    assert geometry.diffusion_chunk(1, 20) == 1
+    assert geometry.diffusion_chunk(4096, 4096) == 1
 
 
 @pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])

@@ -3,13 +3,37 @@ and constant acceleration (CA), extrapolated from the end of the history."""
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
+
+from cdstraj_jax.models import geometry
 
 BASELINES = ("cv", "ca")
 
 
-def constant_velocity(hist, fut_len: int, dt: float) -> np.ndarray:
-    """``p(t0 + k dt) = p(t0) + k dt v``, ``v`` the last history step's velocity.
+def constant_velocity(hist, fut_len: int, mask=None) -> np.ndarray:
+    """``p(t0 + k dt) = p(t0) + k (p(t0) − p(t0 − dt))``: the last history step's velocity.
+
+    The model's own constant-velocity base (:func:`cdstraj_jax.models.geometry.constant_velocity`)
+    with a look-back of one frame, so the baseline and the base it improves on are one function.
+
+    Args:
+        hist: ``[batch, H, 2]`` agent-frame history, metres, oldest first.
+        fut_len: future frames F.
+        mask: ``[batch, H]`` bool, the valid history frames (default: all).
+
+    Returns:
+        ``[batch, F, 2]`` predicted positions, metres.
+    """
+    hist = jnp.asarray(hist, jnp.float32)
+    mask = jnp.ones(hist.shape[:-1], bool) if mask is None else jnp.asarray(mask, bool)
+    return np.asarray(geometry.constant_velocity(hist, mask, fut_len, 1), np.float32)
+
+
+def constant_acceleration(hist, fut_len: int, dt: float) -> np.ndarray:
+    """``p(t0 + τ) = p(t0) + τ v + τ² a / 2`` with ``v``, ``a`` from the last three points
+    (backward differences at ``t0``: ``v = (3p₀ − 4p₋₁ + p₋₂) / 2dt``, ``a = (p₀ − 2p₋₁ + p₋₂)
+    / dt²``).
 
     Args:
         hist: ``[batch, H, 2]`` agent-frame history, metres, oldest first.
@@ -18,19 +42,6 @@ def constant_velocity(hist, fut_len: int, dt: float) -> np.ndarray:
 
     Returns:
         ``[batch, F, 2]`` predicted positions, metres.
-    """
-    hist = np.asarray(hist, np.float64)
-    v = (hist[:, -1] - hist[:, -2]) / dt
-    tau = dt * np.arange(1, fut_len + 1)
-    return (hist[:, -1, None, :] + tau[None, :, None] * v[:, None, :]).astype(np.float32)
-
-
-def constant_acceleration(hist, fut_len: int, dt: float) -> np.ndarray:
-    """``p(t0 + τ) = p(t0) + τ v + τ² a / 2`` with ``v``, ``a`` from the last three points
-    (backward differences at ``t0``: ``v = (3p₀ − 4p₋₁ + p₋₂) / 2dt``, ``a = (p₀ − 2p₋₁ + p₋₂)
-    / dt²``).
-
-    Args and returns as :func:`constant_velocity`.
     """
     hist = np.asarray(hist, np.float64)
     p0, p1, p2 = hist[:, -1], hist[:, -2], hist[:, -3]
@@ -46,7 +57,7 @@ def constant_acceleration(hist, fut_len: int, dt: float) -> np.ndarray:
 def baseline_predict(name: str, hist, fut_len: int, dt: float) -> np.ndarray:
     """Dispatches ``"cv"`` / ``"ca"``."""
     if name == "cv":
-        return constant_velocity(hist, fut_len, dt)
+        return constant_velocity(hist, fut_len)
     if name == "ca":
         return constant_acceleration(hist, fut_len, dt)
     raise ValueError(f"unknown baseline '{name}' (known: {BASELINES})")

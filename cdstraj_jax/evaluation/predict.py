@@ -8,7 +8,7 @@ left/normal, ...), ``mu [M, F, 2]`` and ``sigma [M, F, 2]`` (metres, agent frame
 fixed-size lists of the flattened arrays; their shapes are in the schema metadata. With
 ``--target-samples K``: ``target_samples [K, F, 2]`` (agent frame) and ``target_samples_scene``,
 K futures of the target drawn from its maneuver mixture (a mode by its probability, then each
-frame's Gaussian), beside the K diffusion units of each neighbour that ``--samples`` sets.
+frame's Gaussian), beside the K diffusion units of each neighbour that ``--units`` sets.
 
 An ensemble of runs (``cdstraj predict --ensemble RUN RUN...``) writes its pooled mixture
 (:func:`cdstraj_jax.evaluation.ensemble.pool`): ``E · M`` modes, member-major (mode ``j`` is
