@@ -459,16 +459,15 @@ def load_plugins(files: list[str]) -> None:
     for i, f in enumerate(files):
         spec = importlib.util.spec_from_file_location(f"cdstraj_plugin_{i}", f)
         spec.loader.exec_module(importlib.util.module_from_spec(spec))
-    sys.path.insert(0, str(REPO / "benchmarks"))
 
 
 def run(args, argv: list[str]) -> None:
     """The study of :func:`main`'s parsed ``args``: fine-tune, score (both cached), write."""
     load_plugins(args.plugin)
-    from reproduce_ngsim import commit, write_doc
-
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation.evaluate import load_run
+    from cdstraj_jax.experiments.plan import commit
+    from cdstraj_jax.experiments.render import write_doc
 
     out = Path(args.out)
     data = FullFutureSplit(SampleDataset(out / "samples"), "test")
@@ -517,23 +516,22 @@ def train_from_start(root: Path, base: str, schedule: str, clip: float | None, s
     Raises:
         InputError: ``base`` is not a run of that script.
     """
-    import reproduce_ngsim
-
     from cdstraj_jax.errors import InputError
+    from cdstraj_jax.experiments import cli, plan, runs
 
     out = root / schedule
     argv = ["--dataset", SCRATCH_DATASET, "--out", str(out), "--only", base]
     clip_set = f"diffusion.clip_x0={'null' if clip is None else clip}"
     for kv in (*sets, f"diffusion.schedule={schedule}", clip_set):
         argv += ["--set", kv]
-    args = reproduce_ngsim.build_parser().parse_args(argv)
+    args = cli.build_parser().parse_args(argv)
     try:
-        planned = reproduce_ngsim.experiments(args)
+        planned = plan.experiments(args)
     except ValueError as e:
         raise InputError(None, f"--base {base}: {e}") from None
     if not planned:  # an ensemble of the study (F-ens, sumo-ens) trains no model of its own
         raise InputError(None, f"--base {base}: not a trained run (an ensemble trains nothing)")
-    reproduce_ngsim.run_dataset(SCRATCH_DATASET, args, reproduce_ngsim.invocation_meta(args))
+    runs.run_dataset(SCRATCH_DATASET, args, plan.invocation_meta(args))
     return out / SCRATCH_DATASET
 
 
@@ -572,28 +570,26 @@ def scratch_gains(models: list[dict]) -> dict[str, dict | None]:
     """Each model's paired gain over the first one (``1 − RMSE/RMSE_first`` at 1–5 s, with
     the vehicle-clustered bootstrap of the results tables), from the per-window test errors
     ``reproduce_ngsim.py`` left beside each record; ``None`` where a file is missing."""
-    import reproduce_ngsim
-
     from cdstraj_jax.evaluation.significance import load_errors
+    from cdstraj_jax.experiments.scores import errors_path
+    from cdstraj_jax.experiments.stats import bootstrap_gain
 
     res, errors = {}, {}
     for m in models:
-        path = reproduce_ngsim.errors_path(m["workdir"].parents[1] / f"{m['record']['name']}.json")
+        path = errors_path(m["workdir"].parents[1] / f"{m['record']['name']}.json")
         res[m["schedule"]] = m["record"]
         if path.exists():
             errors[m["schedule"]] = (*load_errors(path), path)
     ref = models[0]["schedule"]
-    return {
-        m["schedule"]: reproduce_ngsim.bootstrap_gain(res, errors, [m["schedule"]], ref)
-        for m in models[1:]
-    }
+    return {m["schedule"]: bootstrap_gain(res, errors, [m["schedule"]], ref) for m in models[1:]}
 
 
 def render_scratch(
     rows: list[dict], models: list[dict], gains: dict, meta: dict, argv, plot
 ) -> str:
     """The generated block of ``--protocol scratch``: the trained models, then the samplers."""
-    import reproduce_ngsim
+    from cdstraj_jax.experiments.stats import BOOTSTRAP, rmse
+    from cdstraj_jax.experiments.tables import cells, fmt_gain
 
     ref = models[0]["schedule"]
     best = models[0]["record"]["test"]["best"]
@@ -612,7 +608,7 @@ def render_scratch(
         f"its config's sampler ({cfg['sampler']}, {cfg['sampler_steps']} steps, K = "
         f"{cfg['num_units']}), its best checkpoint on validation; the gain over `{ref}` is "
         "paired on the same test vehicles (95 % interval from "
-        f"{reproduce_ngsim.BOOTSTRAP['num_resamples']} resamples; positive: better than "
+        f"{BOOTSTRAP['num_resamples']} resamples; positive: better than "
         f"`{ref}`):",
         "",
         "| schedule | 1 s | 2 s | 3 s | 4 s | 5 s | NLL (nats) | best val mean (m) "
@@ -623,13 +619,9 @@ def render_scratch(
         rec = m["record"]
         val = next(iter(rec["summary"]["best"].values()), None)
         g = gains.get(m["schedule"])
-        g4, g5 = (
-            ("–", "–")
-            if g is None
-            else (reproduce_ngsim.fmt_gain(g["horizons"][h]) for h in ("4s", "5s"))
-        )
+        g4, g5 = ("–", "–") if g is None else (fmt_gain(g["horizons"][h]) for h in ("4s", "5s"))
         lines.append(
-            f"| {m['schedule']} | {reproduce_ngsim.cells(reproduce_ngsim.rmse(rec))} | "
+            f"| {m['schedule']} | {cells(rmse(rec))} | "
             f"{rec['test']['best']['nll']:.2f} | {'–' if val is None else f'{val:.2f}'} | "
             f"{m['train_s']:.0f} | {g4} | {g5} |"
         )
@@ -653,18 +645,18 @@ def run_scratch(args, argv: list[str]) -> None:
             windows differ.
     """
     load_plugins(args.plugin)
-    import reproduce_ngsim
-
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.errors import InputError
     from cdstraj_jax.evaluation.evaluate import load_run
+    from cdstraj_jax.experiments.plan import commit
+    from cdstraj_jax.experiments.render import write_doc
 
     root = Path(args.scratch_out)
     root.mkdir(parents=True, exist_ok=True)
     cache = root / f"{args.base}-clip{args.clip_x0}.jsonl"
     done = load_rows(cache)
     rows, models, windows = [], [], None
-    head = reproduce_ngsim.commit()
+    head = commit()
     for sched in args.schedules:
         out = train_from_start(root, args.base, sched, args.clip_x0, args.set)
         model = trained_model(out, args.base, sched)
@@ -693,7 +685,7 @@ def run_scratch(args, argv: list[str]) -> None:
     if args.plot:
         plot_rows(rows, args.plot)
     text = render_scratch(rows, models, scratch_gains(models), meta, argv, args.plot)
-    reproduce_ngsim.write_doc(Path(args.write), text)
+    write_doc(Path(args.write), text)
     print(f"wrote {args.write}")
 
 

@@ -389,15 +389,9 @@ def test_evaluate_and_compare_an_ensemble(run, run2, capsys):
 def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
     run, run2, tmp_path, capsys
 ):
-    import sys
-
-    from tests.conftest import REPO
-
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    import reproduce_ngsim
-
     from cdstraj_jax.evaluation.evaluate import evaluate_run
     from cdstraj_jax.evaluation.significance import load_errors, rmse_by_horizon
+    from cdstraj_jax.experiments import runs, scores
 
     out = tmp_path / "us101"
     (out / "runs").mkdir(parents=True)
@@ -407,10 +401,10 @@ def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
         (out / f"{m}.json").write_text(json.dumps({"name": m, "test": {}}))
     samples = run / "samples"
     # A member not trained yet: reported, nothing written.
-    reproduce_ngsim.score_ensemble("sumo-ens", [*members, "sumo-s2"], out, samples, {})
+    runs.score_ensemble("sumo-ens", [*members, "sumo-s2"], out, samples, {})
     assert "not scored: sumo-s2 not trained" in capsys.readouterr().out
     assert not (out / "sumo-ens.json").exists()
-    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "abc"})
+    runs.score_ensemble("sumo-ens", members, out, samples, {"commit": "abc"})
     rec = json.loads((out / "sumo-ens.json").read_text())
     want = evaluate_run([out / "runs" / m for m in members], samples, "test")
     assert rec["members"] == members and rec["commit"] == "abc"
@@ -425,14 +419,14 @@ def test_reproduce_scores_a_seed_ensemble_once_and_again_when_a_member_changes(
         )
     # Cached while the members' records are unchanged; rescored when one changes.
     mtime = (out / "sumo-ens.json").stat().st_mtime_ns
-    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
+    runs.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
     assert (out / "sumo-ens.json").stat().st_mtime_ns == mtime
     assert json.loads((out / "sumo-ens.json").read_text())["commit"] == "abc"
     (out / "sumo-s1.json").write_text(json.dumps({"name": "sumo-s1", "test": {}, "retrained": 1}))
-    reproduce_ngsim.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
+    runs.score_ensemble("sumo-ens", members, out, samples, {"commit": "def"})
     rec = json.loads((out / "sumo-ens.json").read_text())
     assert rec["commit"] == "def"
-    assert rec["member_records"]["sumo-s1"] == reproduce_ngsim.record_fingerprint(
+    assert rec["member_records"]["sumo-s1"] == scores.record_fingerprint(
         json.loads((out / "sumo-s1.json").read_text())
     )
 

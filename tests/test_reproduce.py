@@ -1,4 +1,5 @@
-"""The results scripts: benchmarks/reproduce_ngsim.py and benchmarks/schedules.py."""
+"""The results scripts: benchmarks/reproduce_ngsim.py (:mod:`cdstraj_jax.experiments`) and
+benchmarks/schedules.py."""
 
 from __future__ import annotations
 
@@ -10,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cdstraj_jax.experiments import cli, plan, render, runs, scores, tables
+from cdstraj_jax.experiments import data as ex_data
+from cdstraj_jax.experiments.drift import MISSING, config_drift
 from tests.conftest import REPO
 
 sys.path.insert(0, str(REPO / "benchmarks"))
-import reproduce_ngsim  # noqa: E402
 import schedules  # noqa: E402
 
 # A tiny model, as the scripts' --set overrides (tests/test_compile_time.py uses it too).
@@ -46,12 +49,12 @@ TINY_SETS = [
 
 
 def fake_record(name, rmse, *, seed=0, nll=2.0, model=None):
-    model = model or {k: True for _, k in reproduce_ngsim.COMPONENTS}
+    model = model or {k: True for _, k in tables.COMPONENTS}
     result = {
-        "rmse_m": dict(zip(reproduce_ngsim.HORIZONS, rmse, strict=True)),
+        "rmse_m": dict(zip(plan.HORIZONS, rmse, strict=True)),
         "nll": nll,
         "samples": 100,
-        "valid_points_by_horizon": dict.fromkeys(reproduce_ngsim.HORIZONS, 10),
+        "valid_points_by_horizon": dict.fromkeys(plan.HORIZONS, 10),
         "checkpoint": {"which": "last", "step": 7},
     }
     return {
@@ -88,11 +91,11 @@ def test_render_reports_seed_mean_std_gain_and_ablations():
         "A-s0": fake_record(
             "A-s0",
             [0.9, 1.9, 2.9, 3.9, 7.5],
-            model={k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS},
+            model={k: k != "use_diffusion" for _, k in tables.COMPONENTS},
         ),
     }
     del res["cv"]["train_s"]
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     assert "| constant velocity | 1.00 | 2.00 | 3.00 | 4.00 | 8.00 |" in text
     # mean ± population std over the two seeds
     assert "0.60 ± 0.10 | 1.10 ± 0.10 | 2.10 ± 0.10 | 3.10 ± 0.10 | 6.00 ± 1.00" in text
@@ -111,11 +114,9 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     rng = np.random.default_rng(0)
     cv_sq = rng.gamma(2.0, 1.0, (40, 25))  # 40 windows of 25 steps
     errors, res = {}, {}
-    no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
-    no_st = {k: k != "use_st_fusion" for _, k in reproduce_ngsim.COMPONENTS}
-    no_time = {
-        k: k not in ("use_st_fusion", "use_temporal_encoder") for _, k in reproduce_ngsim.COMPONENTS
-    }
+    no_diffusion = {k: k != "use_diffusion" for _, k in tables.COMPONENTS}
+    no_st = {k: k != "use_st_fusion" for _, k in tables.COMPONENTS}
+    no_time = {k: k not in ("use_st_fusion", "use_temporal_encoder") for _, k in tables.COMPONENTS}
     # squared errors 0.5625× CV's in every window: RMSE 0.75× CV's in every resample, a 25 %
     # gain with a zero-width interval; A's are 1/0.81 of F's, so F gains 10 % over A, and
     # G's (no LSTM, no ST fusion) are 1/0.64 of F's, a 20 % gain.
@@ -128,11 +129,11 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     ):
         e = fake_errors(cv_sq * scale)
         rmse = rmse_by_horizon(e, 5.0)
-        res[name] = fake_record(name, [rmse[h] for h in reproduce_ngsim.HORIZONS], model=model)
+        res[name] = fake_record(name, [rmse[h] for h in plan.HORIZONS], model=model)
         errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
     res["F-s0"]["test"]["best_mean"] = res["F-s0"]["test"]["best"]
     del errors["D-s0"]  # scored before the records had errors: no interval in its row
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    text = "\n".join(render.render_dataset("us101", res, errors=errors))
     gains = [x for x in text.splitlines() if x.startswith("Gain over constant velocity")]
     assert "95 % interval from 2000 resamples of the 8 test vehicles, 8 of them" in gains[0]
     assert "5 s +25.0 % [+25.0, +25.0]" in gains[0] and "1 s +25.0 % [+25.0, +25.0]" in gains[0]
@@ -151,11 +152,11 @@ def test_render_puts_bootstrap_intervals_on_the_gains_from_per_window_errors(tmp
     # an error file that does not give its record's RMSE is refused, naming the file
     res["A-s0"]["test"]["best"]["rmse_m"]["5s"] *= 1.01
     with pytest.raises(InputError, match=r"A-s0.errors.npz: per-window errors give RMSE .* 5s"):
-        reproduce_ngsim.render_dataset("us101", res, errors=errors)
+        render.render_dataset("us101", res, errors=errors)
     res["A-s0"]["test"]["best"]["rmse_m"]["5s"] /= 1.01
     # without the errors of every member, the gain is the plain one, without an interval
     del errors["F-s0"]
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    text = "\n".join(render.render_dataset("us101", res, errors=errors))
     assert "5 s +25.0 %." in text and "interval" not in text
 
 
@@ -170,7 +171,7 @@ def test_render_gives_a_seed_ensemble_its_row_and_its_gains_over_cv_and_its_memb
     for name, scale, seed in (("cv", 1.0, 0), ("sumo-s0", 0.64, 0), ("sumo-s1", 0.36, 1)):
         e = fake_errors(cv_sq * scale)
         r = rmse_by_horizon(e, 5.0)
-        res[name] = fake_record(name, [r[h] for h in reproduce_ngsim.HORIZONS], seed=seed)
+        res[name] = fake_record(name, [r[h] for h in plan.HORIZONS], seed=seed)
         errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
     del res["cv"]["train_s"]  # a baseline trains nothing
     e = fake_errors(cv_sq * 0.25)
@@ -180,16 +181,12 @@ def test_render_gives_a_seed_ensemble_its_row_and_its_gains_over_cv_and_its_memb
         "commit": "abc1234",
         "machine": "test machine",
         "members": ["sumo-s0", "sumo-s1"],
-        "member_records": {
-            m: reproduce_ngsim.record_fingerprint(res[m]) for m in ("sumo-s0", "sumo-s1")
-        },
+        "member_records": {m: scores.record_fingerprint(res[m]) for m in ("sumo-s0", "sumo-s1")},
         "eval_s": 9.0,
-        "test": {
-            "best": fake_record("x", [r[h] for h in reproduce_ngsim.HORIZONS])["test"]["best"]
-        },
+        "test": {"best": fake_record("x", [r[h] for h in plan.HORIZONS])["test"]["best"]},
     }
     errors["sumo-ens"] = (e, 5.0, tmp_path / "sumo-ens.errors.npz")
-    lines = reproduce_ngsim.render_dataset("us101", res, errors=errors)
+    lines = render.render_dataset("us101", res, errors=errors)
     row = next(x for x in lines if "ensemble of the seeds" in x)
     assert row.endswith("| 2.00 | 2 (seeds 0, 1) as one predictor |") and "stale" not in row
     assert f"| {r['5s']:.2f} |" in row
@@ -206,35 +203,35 @@ def test_render_gives_a_seed_ensemble_its_row_and_its_gains_over_cv_and_its_memb
     assert "2 trainings and 1 ensemble scored, 2 min of" in "\n".join(lines)
     # A member retrained since it was scored: the row says so and drops the members' gain.
     res["sumo-s1"]["train_s"] = 61.0
-    lines = reproduce_ngsim.render_dataset("us101", res, errors=errors)
+    lines = render.render_dataset("us101", res, errors=errors)
     assert "(stale: sumo-s1 changed since it was scored; rerun)" in "\n".join(lines)
     assert not any(x.startswith("Gain of the ensemble") for x in lines)
 
 
 def test_the_ensemble_study_plans_one_predictor_per_group_of_two_seeds_or_more():
-    parse = reproduce_ngsim.build_parser().parse_args
-    assert reproduce_ngsim.ensembles(parse([])) == [
+    parse = cli.build_parser().parse_args
+    assert plan.ensembles(parse([])) == [
         ("F-ens", ["F-s0", "F-s1", "F-s2"]),
         ("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"]),
         ("sumo-refit-ens", ["sumo-refit-s0", "sumo-refit-s1", "sumo-refit-s2"]),
     ]
-    assert reproduce_ngsim.ensembles(parse(["--seeds", "0", "--sumo-seeds", "2", "1"])) == [
+    assert plan.ensembles(parse(["--seeds", "0", "--sumo-seeds", "2", "1"])) == [
         ("sumo-ens", ["sumo-s1", "sumo-s2"]),
         ("sumo-refit-ens", ["sumo-refit-s1", "sumo-refit-s2"]),
     ]
-    assert reproduce_ngsim.ensembles(parse(["--studies", "ensemble"])) == [
+    assert plan.ensembles(parse(["--studies", "ensemble"])) == [
         ("F-ens", ["F-s0", "F-s1", "F-s2"])  # no SUMO fine-tunings without --studies sumo
     ]
     only = parse(["--only", "sumo-ens"])
-    assert reproduce_ngsim.ensembles(only) == [("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"])]
-    assert reproduce_ngsim.experiments(only) == []  # it scores the cached members, trains none
+    assert plan.ensembles(only) == [("sumo-ens", ["sumo-s0", "sumo-s1", "sumo-s2"])]
+    assert plan.experiments(only) == []  # it scores the cached members, trains none
     with pytest.raises(ValueError, match="--only F-ens: not a run"):
-        reproduce_ngsim.experiments(parse(["--seeds", "0", "--only", "F-ens"]))
+        plan.experiments(parse(["--seeds", "0", "--only", "F-ens"]))
 
 
 def test_an_unknown_study_is_refused(capsys):
     with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.main(["--studies", "ensembles"])
+        cli.main(["--studies", "ensembles"])
     assert e.value.code == 2
     assert "invalid choice: 'ensembles'" in capsys.readouterr().err
 
@@ -246,8 +243,8 @@ def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_sa
 
     rng = np.random.default_rng(1)
     base = rng.gamma(2.0, 1.0, (40, 25))  # 40 windows of 25 steps
-    no_lstm = {k: k != "use_temporal_encoder" for _, k in reproduce_ngsim.COMPONENTS}
-    no_diffusion = {k: k != "use_diffusion" for _, k in reproduce_ngsim.COMPONENTS}
+    no_lstm = {k: k != "use_temporal_encoder" for _, k in tables.COMPONENTS}
+    no_diffusion = {k: k != "use_diffusion" for _, k in tables.COMPONENTS}
     errors, res = {}, {}
     # F's squared errors are 0.64× and 0.81× the base at seeds 0 and 1 (RMSE 0.8× and 0.9×);
     # B's are 1.0× at both: the mean over seeds gains 1 − 0.85 = 15 % in every resample.
@@ -263,11 +260,9 @@ def test_render_pairs_an_ablation_of_several_seeds_with_the_full_model_at_the_sa
     ):
         e = fake_errors(base * scale)
         r = rmse_by_horizon(e, 5.0)
-        res[name] = fake_record(
-            name, [r[h] for h in reproduce_ngsim.HORIZONS], seed=seed, model=model
-        )
+        res[name] = fake_record(name, [r[h] for h in plan.HORIZONS], seed=seed, model=model)
         errors[name] = (e, 5.0, tmp_path / f"{name}.errors.npz")
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res, errors=errors))
+    text = "\n".join(render.render_dataset("us101", res, errors=errors))
     rows = {x.split(" | ")[0]: x for x in text.splitlines() if x.startswith("| ") and " (" in x}
     b_row = rows["| B (B-s0, B-s1)"]
     assert b_row.endswith("| +15.0 % [+15.0, +15.0] | +15.0 % [+15.0, +15.0] |")
@@ -289,11 +284,11 @@ def test_render_names_every_machine_the_runs_came_from():
         "F-s1": fake_record("F-s1", [0.7, 1.2, 2.2, 3.2, 7.0], seed=1),
     }
     res["F-s1"]["machine"] = "x86_64, AMD EPYC, 2 CPU cores"
-    footer = [x for x in reproduce_ngsim.render_dataset("us101", res) if "trainings" in x]
+    footer = [x for x in render.render_dataset("us101", res) if "trainings" in x]
     assert footer and footer[0].endswith("; test machine; x86_64, AMD EPYC, 2 CPU cores.")
     # runs trained under another --out and copied in say where they came from
     res["F-s1"]["copied_from"] = "runs/tune/long/us101"
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     assert "F-s1: trained under `runs/tune/long/us101` by an invocation with the same" in text
     assert "F-s0: trained under" not in text
 
@@ -305,10 +300,10 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
         "F-s1": fake_record("F-s1", [0.7, 1.2, 2.2, 3.2, 7.0], seed=1),
     }
     for n, v in (("F-s0", 4.0), ("F-s1", 6.0)):
-        mean = dict(res[n]["test"]["best"], rmse_m=dict.fromkeys(reproduce_ngsim.HORIZONS, v))
+        mean = dict(res[n]["test"]["best"], rmse_m=dict.fromkeys(plan.HORIZONS, v))
         res[n]["test"]["best_mean"] = mean
         res[n]["sets"] = ["train.nll_epochs=12"]
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     label = "CDSTraj (this code), trained from scratch"
     assert f"| {label}, mixture-mean point | 5.00 ± 1.00 |" in text
     assert f"({label}, mean over seeds, mixture mean): 1 s" in text
@@ -316,34 +311,34 @@ def test_render_adds_the_mixture_mean_row_and_the_overrides():
     assert "Every run here was trained by an invocation with `--set train.nll_epochs=12`." in text
     # runs of different invocations in one --out are listed one by one, not as the first one's
     res["F-s1"]["sets"] = []
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     assert "Every run here" not in text
     assert "by run: F-s0: `--set train.nll_epochs=12`; F-s1: none." in text
     assert "today's" not in text  # partial configs (hand-written records): no drift line
 
 
 def test_block_markers_keep_a_recipe_study_apart(tmp_path):
-    begin, end = reproduce_ngsim.markers("recipe")
+    begin, end = render.markers("recipe")
     assert begin == "<!-- reproduce_ngsim_recipe:begin -->"
     doc = tmp_path / "r.md"
-    doc.write_text(f"# R\n\n{reproduce_ngsim.BEGIN}\nmain\n{reproduce_ngsim.END}\n")
-    text = reproduce_ngsim.render(tmp_path / "empty", [], "recipe")
+    doc.write_text(f"# R\n\n{render.BEGIN}\nmain\n{render.END}\n")
+    text = render.render(tmp_path / "empty", [], "recipe")
     assert text.startswith(begin) and text.endswith(end) and "not run yet" not in text
-    reproduce_ngsim.write_doc(doc, text)
-    reproduce_ngsim.write_doc(doc, text)
+    render.write_doc(doc, text)
+    render.write_doc(doc, text)
     out = doc.read_text()
     assert out.count(begin) == 1 and "\nmain\n" in out
     with pytest.raises(ValueError, match="--block no spaces"):
-        reproduce_ngsim.markers("no spaces")
+        render.markers("no spaces")
     with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.main(["--render-only", "--block", "a b", "--write", str(doc)])
+        cli.main(["--render-only", "--block", "a b", "--write", str(doc)])
     assert e.value.code == 2 and doc.read_text() == out  # nothing written
     (tmp_path / "out" / "us101").mkdir(parents=True)
     rec = fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0])
     (tmp_path / "out" / "us101" / "cv.json").write_text(json.dumps(rec))
-    text = reproduce_ngsim.render(tmp_path / "out", [], "recipe")
+    text = render.render(tmp_path / "out", [], "recipe")
     assert "\n#### NGSIM US-101\n" in text and "Urban" not in text  # under its own section
-    assert "\n### NGSIM US-101\n" in reproduce_ngsim.render(tmp_path / "out", [])
+    assert "\n### NGSIM US-101\n" in render.render(tmp_path / "out", [])
 
 
 def test_write_doc_replaces_only_between_markers(tmp_path):
@@ -352,9 +347,9 @@ def test_write_doc_replaces_only_between_markers(tmp_path):
         "# Results\n\nintro\n\n<!-- reproduce_ngsim:begin -->\nold\n"
         "<!-- reproduce_ngsim:end -->\n\n## After\n"
     )
-    new = f"{reproduce_ngsim.BEGIN}\nnew table\n{reproduce_ngsim.END}"
-    reproduce_ngsim.write_doc(doc, new)
-    reproduce_ngsim.write_doc(doc, new)  # idempotent
+    new = f"{render.BEGIN}\nnew table\n{render.END}"
+    render.write_doc(doc, new)
+    render.write_doc(doc, new)  # idempotent
     text = doc.read_text()
     assert "old" not in text and text.count("new table") == 1
     assert text.startswith("# Results\n\nintro\n") and text.endswith("## After\n")
@@ -434,7 +429,7 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
         step = {"best": 4, "last": 5}[which]
         res = {
             p: {
-                "rmse_m": dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0),
+                "rmse_m": dict.fromkeys(plan.HORIZONS, 1.0),
                 "checkpoint": {"which": which, "step": step},
                 "point": p,
             }
@@ -446,15 +441,15 @@ def test_a_run_that_stopped_early_is_scored_not_retrained(tmp_path, monkeypatch)
     monkeypatch.setattr(loop, "train", fake_train)
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
     monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
-    monkeypatch.setattr(reproduce_ngsim, "save_run_errors", lambda *a: saved.append(a[2]))
+    monkeypatch.setattr(runs, "save_run_errors", lambda *a: saved.append(a[2]))
     result = tmp_path / "F-s0.json"
     args = ("F-s0", None, tmp_path / "run", tmp_path / "samples", result, {})
-    reproduce_ngsim.train_and_score(*args)
+    runs.train_and_score(*args)
     record = json.loads(result.read_text())
     # The record's time is the loop's own, which counts every session of a resumed run.
     assert calls == [False] and record["summary"]["step"] == 5 and record["train_s"] == 123.0
     result.unlink()  # as if the session ended between training and scoring
-    reproduce_ngsim.train_and_score(*args)
+    runs.train_and_score(*args)
     assert calls == [False]  # not resumed past its early stop
     test = json.loads(result.read_text())["test"]
     assert test["last"]["checkpoint"] == {"which": "last", "step": 5}
@@ -478,10 +473,10 @@ def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path, monkey
     (run / "checkpoints" / "last").mkdir(parents=True)  # what orbax leaves before a save
     args = ("F-s0", None, run, tmp_path / "samples", tmp_path / "F-s0.json", {})
     with pytest.raises(SystemExit):  # interrupted: "rerun to resume"
-        reproduce_ngsim.train_and_score(*args)
+        runs.train_and_score(*args)
     (run / "checkpoints" / "last" / "7").mkdir()  # a saved step
     with pytest.raises(SystemExit):
-        reproduce_ngsim.train_and_score(*args)
+        runs.train_and_score(*args)
     assert calls == [False, True]
     assert not loop.has_checkpoint(tmp_path / "nothing")
 
@@ -497,14 +492,14 @@ def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monke
 
     def fake_eval(workdir, data, split, *, which, points=None):
         evals.append(which)
-        rmse = dict.fromkeys(reproduce_ngsim.HORIZONS, 1.0)
+        rmse = dict.fromkeys(plan.HORIZONS, 1.0)
         return {p: {"rmse_m": rmse, "checkpoint": {"which": which, "step": 5}} for p in points}
 
     monkeypatch.setattr(evaluate, "evaluate_run", fake_eval)
     monkeypatch.setattr(checkpoint, "Checkpointer", LastStepIs5)
-    monkeypatch.setattr(reproduce_ngsim, "save_run_errors", lambda *a: None)
+    monkeypatch.setattr(runs, "save_run_errors", lambda *a: None)
     result = tmp_path / "F-s0.json"
-    reproduce_ngsim.train_and_score("F-s0", None, tmp_path / "run", tmp_path, result, {})
+    runs.train_and_score("F-s0", None, tmp_path / "run", tmp_path, result, {})
     test = json.loads(result.read_text())["test"]
     assert evals == ["best"]
     assert test["last"]["checkpoint"] == {"which": "last", "step": 5}
@@ -514,17 +509,15 @@ def test_the_last_checkpoint_is_not_rescored_when_it_is_the_best(tmp_path, monke
 def test_write_doc_keeps_each_scripts_block_in_its_own_place(tmp_path):
     doc = tmp_path / "results.md"
     doc.write_text(
-        f"# R\n\n## Real\n\n{reproduce_ngsim.BEGIN}\n{reproduce_ngsim.END}\n\n"
+        f"# R\n\n## Real\n\n{render.BEGIN}\n{render.END}\n\n"
         f"## Schedules\n\n{schedules.BEGIN}\n{schedules.END}\n"
     )
     for i in range(2):
-        reproduce_ngsim.write_doc(
-            doc, f"{reproduce_ngsim.BEGIN}\ntables {i}\n{reproduce_ngsim.END}"
-        )
-        reproduce_ngsim.write_doc(doc, f"{schedules.BEGIN}\nstudy {i}\n{schedules.END}")
+        render.write_doc(doc, f"{render.BEGIN}\ntables {i}\n{render.END}")
+        render.write_doc(doc, f"{schedules.BEGIN}\nstudy {i}\n{schedules.END}")
     text = doc.read_text()
     assert text == (
-        f"# R\n\n## Real\n\n{reproduce_ngsim.BEGIN}\ntables 1\n{reproduce_ngsim.END}\n\n"
+        f"# R\n\n## Real\n\n{render.BEGIN}\ntables 1\n{render.END}\n\n"
         f"## Schedules\n\n{schedules.BEGIN}\nstudy 1\n{schedules.END}\n"
     )
 
@@ -537,7 +530,7 @@ def test_render_reports_sumo_seeds_as_their_own_row():
         "sumo-s0": fake_record("sumo-s0", [0.4, 0.8, 1.6, 2.4, 3.0], seed=0),
         "sumo-s1": fake_record("sumo-s1", [0.6, 1.0, 1.8, 2.6, 5.0], seed=1),
     }
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     row = "| **CDSTraj (this code), SUMO pre-trained then fine-tuned** | 0.50 ± 0.10 |"
     assert row in text and "2 (seeds 0, 1) |" in text
     label = "CDSTraj (this code), SUMO pre-trained then fine-tuned"
@@ -546,7 +539,7 @@ def test_render_reports_sumo_seeds_as_their_own_row():
     assert text.index(row) < text.index("| CDSTraj (this code), trained from scratch |")
     # On the urban scenes the headline is the model trained from scratch (the pre-training
     # failed its rule there): the same records put that row in bold instead.
-    urban = "\n".join(reproduce_ngsim.render_dataset("urban", res))
+    urban = "\n".join(render.render_dataset("urban", res))
     assert "| **CDSTraj (this code), trained from scratch** | 0.50 |" in urban
     assert "| CDSTraj (this code), SUMO pre-trained then fine-tuned | 0.50 ± 0.10 |" in urban
     # the pre-training run is not one of the fine-tuning seeds
@@ -567,22 +560,22 @@ def test_the_refit_study_trains_on_train_and_val_and_is_scored_on_the_shared_tes
     def fake_train_and_score(name, cfg, workdir, samples, result_path, meta, test_samples=None):
         calls[name] = (cfg, Path(samples), Path(test_samples or samples))
 
-    monkeypatch.setattr(reproduce_ngsim, "train_and_score", fake_train_and_score)
-    monkeypatch.setattr(reproduce_ngsim, "prepare_sumo", lambda *a, **k: tmp_path / "sumo")
+    monkeypatch.setattr(runs, "train_and_score", fake_train_and_score)
+    monkeypatch.setattr(runs, "prepare_sumo", lambda *a, **k: tmp_path / "sumo")
     out = tmp_path / "out"
     sets = [a for s in TINY_SETS for a in ("--set", s)]
-    args = reproduce_ngsim.build_parser().parse_args(
+    args = cli.build_parser().parse_args(
         ["--out", str(out), "--dataset", "us101", "--studies", "refit", "--sumo-seeds", "0"]
         + ["--only", "sumo-refit-s0"]
         + sets
     )
-    assert [n for n, _ in reproduce_ngsim.experiments(args)] == ["sumo-refit-s0"]
+    assert [n for n, _ in plan.experiments(args)] == ["sumo-refit-s0"]
     # The pre-training is cached, so only the refit is "trained".
-    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), args.set)
+    base = load_config(str(plan.REPO / "configs/ngsim.py"), args.set)
     (out / "us101").mkdir(parents=True)
-    pre = {"config": to_dict(reproduce_ngsim.pretrain_config(base, args))}
+    pre = {"config": to_dict(plan.pretrain_config(base, args))}
     (out / "us101" / "sumo-pretrain.json").write_text(json.dumps(pre))
-    reproduce_ngsim.run_dataset("us101", args, {"commit": "x"})
+    runs.run_dataset("us101", args, {"commit": "x"})
     cfg, train_samples, test_samples = calls["sumo-refit-s0"]
     us = out / "us101"
     assert (train_samples, test_samples) == (us / "refit-samples", us / "samples")
@@ -613,7 +606,7 @@ def test_the_refit_study_trains_on_train_and_val_and_is_scored_on_the_shared_tes
 def test_a_refit_that_cannot_train_is_refused_before_any_work(tmp_path, capsys, extra, message):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.main(
+        cli.main(
             ["--out", str(out), "--dataset", "us101", "--studies", "sumo", "refit"]
             + ["--sumo-seeds", "0", "--write", str(tmp_path / "r.md"), *extra]
         )
@@ -639,9 +632,7 @@ def test_concurrent_invocations_window_the_data_once(tmp_path, monkeypatch):
     out = tmp_path / "us101"
     out.mkdir()
     cfg = type("Cfg", (), {"data": None})()
-    threads = [
-        threading.Thread(target=reproduce_ngsim.prepare_refit, args=(out, cfg)) for _ in range(2)
-    ]
+    threads = [threading.Thread(target=ex_data.prepare_refit, args=(out, cfg)) for _ in range(2)]
     for t in threads:
         t.start()
     for t in threads:
@@ -656,7 +647,7 @@ def test_render_gives_the_refit_seeds_their_own_row():
         "sumo-refit-s0": fake_record("sumo-refit-s0", [0.4, 0.8, 1.6, 2.4, 4.0], seed=0),
         "sumo-refit-s1": fake_record("sumo-refit-s1", [0.6, 1.0, 1.8, 2.6, 6.0], seed=1),
     }
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     label = "CDSTraj (this code), SUMO pre-trained then fine-tuned on train + val, last checkpoint"
     assert f"| {label} | 0.50 ± 0.10 |" in text and "2 (seeds 0, 1) |" in text
     assert f"({label}, mean over seeds): 1 s +50.0 %" in text and "5 s +37.5 %" in text
@@ -664,7 +655,7 @@ def test_render_gives_the_refit_seeds_their_own_row():
     assert "| **CDSTraj (this code), SUMO pre-trained then fine-tuned** | 0.40 |" in text
     assert "the train + val rows: the last checkpoint" in text
     assert "the train + val rows" not in "\n".join(
-        reproduce_ngsim.render_dataset("us101", {k: v for k, v in res.items() if "refit" not in k})
+        render.render_dataset("us101", {k: v for k, v in res.items() if "refit" not in k})
     )
 
 
@@ -679,13 +670,13 @@ def test_render_names_a_simulated_pretraining_table():
         },
         "sumo-s1": fake_record("sumo-s1", [0.6, 1.0, 1.8, 2.6, 5.0], seed=1),
     }
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     assert (
         "SUMO pre-training data: `runs/sumo_us101.parquet`, windows with a `t0` every 10 "
         "frames, 1234 training windows." in text
     )
     res["sumo-pretrain"]["data"] = "bundled SUMO"
-    assert "pre-training data" not in "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert "pre-training data" not in "\n".join(render.render_dataset("us101", res))
 
 
 def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys):
@@ -693,12 +684,12 @@ def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys
 
     cfg = to_dict(Config())
     path = tmp_path / "F-s0.json"
-    assert not reproduce_ngsim.is_cached(path, cfg)
+    assert not runs.is_cached(path, cfg)
     path.write_text(json.dumps({"name": "F-s0", "config": cfg}))
-    assert reproduce_ngsim.is_cached(path, cfg)
+    assert runs.is_cached(path, cfg)
     other = to_dict(override(Config(), ["model.cv_lookback_frames=1"]))
     with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.is_cached(path, other)
+        runs.is_cached(path, other)
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert str(path) in err and "'model.cv_lookback_frames': 3 there, 1 now" in err
@@ -717,15 +708,13 @@ def test_an_only_name_that_selects_nothing_is_refused(tmp_path, capsys, argv, un
     """It used to select nothing, silently, and the invocation "succeeded" without training."""
     doc = tmp_path / "results.md"
     with pytest.raises(SystemExit) as e:
-        reproduce_ngsim.main([*argv, "--studies", "mirror", "--write", str(doc)])
+        cli.main([*argv, "--studies", "mirror", "--write", str(doc)])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert f"--only {unknown}: not a run of this invocation" in err and "A-s0" in err
     assert not doc.exists()
-    args = reproduce_ngsim.build_parser().parse_args(
-        ["--ablation-seeds", "0", "1", "--only", "G-s1"]
-    )
-    assert [n for n, _ in reproduce_ngsim.experiments(args)] == ["G-s1"]
+    args = cli.build_parser().parse_args(["--ablation-seeds", "0", "1", "--only", "G-s1"])
+    assert [n for n, _ in plan.experiments(args)] == ["G-s1"]
 
 
 def test_every_sumo_seed_shares_one_pretraining_config():
@@ -733,38 +722,34 @@ def test_every_sumo_seed_shares_one_pretraining_config():
     the first one's cached record ("cached run was trained with another config")."""
     from cdstraj_jax.config import load_config, override, to_dict
 
-    args = reproduce_ngsim.build_parser().parse_args(
-        ["--studies", "sumo", "--sumo-seeds", "1", "2"]
-    )
-    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
-    pre = to_dict(reproduce_ngsim.pretrain_config(base, args))
+    args = cli.build_parser().parse_args(["--studies", "sumo", "--sumo-seeds", "1", "2"])
+    base = load_config(str(plan.REPO / "configs/ngsim.py"), [])
+    pre = to_dict(plan.pretrain_config(base, args))
     assert pre["train"]["seed"] == 1 and pre["train"]["early_stopping_patience"] is None
     assert (pre["train"]["mse_epochs"], pre["train"]["nll_epochs"]) == tuple(args.pretrain_epochs)
-    runs = dict(reproduce_ngsim.experiments(args))
-    fine = [reproduce_ngsim.run_config(base, runs[f"sumo-s{s}"]) for s in (1, 2)]
+    planned = dict(plan.experiments(args))
+    fine = [plan.run_config(base, planned[f"sumo-s{s}"]) for s in (1, 2)]
     assert [c.train.seed for c in fine] == [1, 2]
     # Asked for by --only sumo-s2, it is still the same pre-training (the first seed's).
-    only = reproduce_ngsim.build_parser().parse_args(
+    only = cli.build_parser().parse_args(
         ["--studies", "sumo", "--sumo-seeds", "1", "2", "--only", "sumo-s2"]
     )
-    assert [n for n, _ in reproduce_ngsim.experiments(only)] == ["sumo-s2"]
-    assert to_dict(reproduce_ngsim.pretrain_config(base, only)) == pre
+    assert [n for n, _ in plan.experiments(only)] == ["sumo-s2"]
+    assert to_dict(plan.pretrain_config(base, only)) == pre
     # Nor does the seeds' order: the pre-training's seed is its own (--pretrain-seed, default 1).
     for seeds in (["0", "1", "2"], ["2", "0"]):
-        other = reproduce_ngsim.build_parser().parse_args(
-            ["--studies", "sumo", "--sumo-seeds", *seeds]
-        )
-        assert to_dict(reproduce_ngsim.pretrain_config(base, other)) == pre
-    seed0 = reproduce_ngsim.build_parser().parse_args(["--pretrain-seed", "0"])
-    assert reproduce_ngsim.pretrain_config(base, seed0).train.seed == 0
+        other = cli.build_parser().parse_args(["--studies", "sumo", "--sumo-seeds", *seeds])
+        assert to_dict(plan.pretrain_config(base, other)) == pre
+    seed0 = cli.build_parser().parse_args(["--pretrain-seed", "0"])
+    assert plan.pretrain_config(base, seed0).train.seed == 0
     # Which checkpoint the fine-tunings take from it is theirs: `--set
     # train.init_from_checkpoint=last` reaches every run's config but not the pre-training's,
     # so its cached record still matches.
     last = override(base, ["train.init_from_checkpoint=last"])
-    assert to_dict(reproduce_ngsim.pretrain_config(last, args)) == pre
-    assert reproduce_ngsim.run_config(last, runs["sumo-s1"]).train.init_from_checkpoint == "last"
+    assert to_dict(plan.pretrain_config(last, args)) == pre
+    assert plan.run_config(last, planned["sumo-s1"]).train.init_from_checkpoint == "last"
     # the default command fine-tunes seeds 0, 1 and 2 after the pre-training
-    default = dict(reproduce_ngsim.experiments(reproduce_ngsim.build_parser().parse_args([])))
+    default = dict(plan.experiments(cli.build_parser().parse_args([])))
     assert [n for n in default if n.startswith("sumo-s")] == ["sumo-s0", "sumo-s1", "sumo-s2"]
     # and every ablation once, G (both time-mixing parts off) included
     ablations = {n: o["ablation"] for n, o in default.items() if "ablation" in o}
@@ -775,8 +760,8 @@ def test_render_says_what_the_runs_differ_in_from_todays_config():
     """A block rendered after the config file moved on says what to --set to retrain its runs."""
     from cdstraj_jax.config import load_config, override, to_dict
 
-    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
-    args = reproduce_ngsim.build_parser().parse_args(["--studies", "sumo", "--sumo-seeds", "1"])
+    base = load_config(str(plan.REPO / "configs/ngsim.py"), [])
+    args = cli.build_parser().parse_args(["--studies", "sumo", "--sumo-seeds", "1"])
 
     def record(name, cfg, overrides):
         rec = fake_record(name, [0.5, 1.0, 2.0, 3.0, 5.0])
@@ -788,10 +773,10 @@ def test_render_says_what_the_runs_differ_in_from_todays_config():
         "F-s0": record("F-s0", override(base, ["train.seed=0"]), {"train.seed": 0}),
         "A-s0": record(
             "A-s0",
-            reproduce_ngsim.run_config(base, {"ablation": "A", "train.seed": 0}),
+            plan.run_config(base, {"ablation": "A", "train.seed": 0}),
             {"ablation": "A", "train.seed": 0},
         ),
-        "sumo-pretrain": record("sumo-pretrain", reproduce_ngsim.pretrain_config(base, args), {}),
+        "sumo-pretrain": record("sumo-pretrain", plan.pretrain_config(base, args), {}),
         "sumo-s1": record(
             "sumo-s1",
             override(base, ["train.seed=1", "train.init_from=runs/x/sumo-pretrain"]),
@@ -799,26 +784,26 @@ def test_render_says_what_the_runs_differ_in_from_todays_config():
         ),
     }
     # the runs' own seeds, ablations, pre-training epochs and init_from are not drift
-    assert reproduce_ngsim.config_drift("us101", res) == ({}, sorted(set(res) - {"cv"}))
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    assert config_drift("us101", res) == ({}, sorted(set(res) - {"cv"}))
+    text = "\n".join(render.render_dataset("us101", res))
     assert "Every run here has today's `configs/ngsim.py` config, apart from" in text
     # one run trained with an older value, one whose record predates a key
     res["F-s0"]["config"]["model"]["cv_lookback_frames"] = 3
     del res["A-s0"]["config"]["train"]["early_stopping_per_stage"]
-    drift, compared = reproduce_ngsim.config_drift("us101", res)
+    drift, compared = config_drift("us101", res)
     assert drift == {
         "model.cv_lookback_frames": {"3": ["F-s0"]},
-        "train.early_stopping_per_stage": {reproduce_ngsim.MISSING: ["A-s0"]},
+        "train.early_stopping_per_stage": {MISSING: ["A-s0"]},
     }
-    line = next(x for x in reproduce_ngsim.render_dataset("us101", res) if "today's" in x)
+    line = next(x for x in render.render_dataset("us101", res) if "today's" in x)
     assert "`model.cv_lookback_frames=3` (F-s0), now 1;" in line
     assert "no `train.early_stopping_per_stage` (older record) (A-s0), now true." in line
     # a value every run shares is not followed by the list of runs
     for n in ("A-s0", "sumo-pretrain", "sumo-s1"):
         res[n]["config"]["model"]["cv_lookback_frames"] = 3
-    drift, _ = reproduce_ngsim.config_drift("us101", res)
+    drift, _ = config_drift("us101", res)
     assert drift["model.cv_lookback_frames"] == {"3": compared}
-    line = next(x for x in reproduce_ngsim.render_dataset("us101", res) if "today's" in x)
+    line = next(x for x in render.render_dataset("us101", res) if "today's" in x)
     assert "with `model.cv_lookback_frames=3`, now 1;" in line
 
 
@@ -831,27 +816,25 @@ def test_a_finetune_set_reaches_the_finetunings_and_not_the_cached_pretraining(
 
     argv = ["--studies", "sumo", "--sumo-seeds", "0", "--out", str(tmp_path), "--dataset", "us101"]
     argv += ["--seeds", "0", "--ablations", "--only", "sumo-s0"]
-    args = reproduce_ngsim.build_parser().parse_args(
-        [*argv, "--finetune-set", "train.learning_rate=3e-4"]
-    )
-    base = load_config(str(reproduce_ngsim.REPO / "configs/ngsim.py"), [])
+    args = cli.build_parser().parse_args([*argv, "--finetune-set", "train.learning_rate=3e-4"])
+    base = load_config(str(plan.REPO / "configs/ngsim.py"), [])
     out = tmp_path / "us101"
     out.mkdir()
     for b in ("cv", "ca"):
         (out / f"{b}.json").write_text("{}")
     pre = fake_record("sumo-pretrain", [0.9, 1.9, 2.8, 4.1, 6.5])
-    pre["config"] = to_dict(reproduce_ngsim.pretrain_config(base, args))
+    pre["config"] = to_dict(plan.pretrain_config(base, args))
     (out / "sumo-pretrain.json").write_text(json.dumps(pre))
     trained = []
-    monkeypatch.setattr(reproduce_ngsim, "prepare_data", lambda *a: out / "samples")
-    monkeypatch.setattr(reproduce_ngsim, "prepare_sumo", lambda *a: out / "sumo-samples")
-    monkeypatch.setattr(reproduce_ngsim, "backfill_errors", lambda *a: None)
+    monkeypatch.setattr(runs, "prepare_data", lambda *a: out / "samples")
+    monkeypatch.setattr(runs, "prepare_sumo", lambda *a: out / "sumo-samples")
+    monkeypatch.setattr(runs, "backfill_errors", lambda *a: None)
     monkeypatch.setattr(
-        reproduce_ngsim,
+        runs,
         "train_and_score",
         lambda name, cfg, *a, **k: trained.append((name, cfg, a)),
     )
-    reproduce_ngsim.run_dataset("us101", args, {"sets": []})
+    runs.run_dataset("us101", args, {"sets": []})
     # the pre-training was cached (not retrained); only the fine-tuning took the key
     assert [name for name, _, _ in trained] == ["sumo-s0"]
     _, cfg, (*_, meta) = trained[0]
@@ -862,7 +845,7 @@ def test_a_finetune_set_reaches_the_finetunings_and_not_the_cached_pretraining(
     # the rendered table says which runs had it, and the drift line names the value
     rec = {**fake_record("sumo-s0", [0.5, 1.0, 2.0, 3.0, 5.0]), **meta}
     res = {"cv": fake_record("cv", [1.0, 2.0, 3.0, 4.0, 8.0]), "sumo-pretrain": pre, "sumo-s0": rec}
-    text = "\n".join(reproduce_ngsim.render_dataset("us101", res))
+    text = "\n".join(render.render_dataset("us101", res))
     assert "sumo-pretrain: none; sumo-s0: `--finetune-set train.learning_rate=3e-4`." in text
     assert "`train.learning_rate=0.0003` (sumo-s0), now 0.001" in text
     # not a training key, a run's own key, or an unknown one: status 2 before any work
@@ -874,7 +857,7 @@ def test_a_finetune_set_reaches_the_finetunings_and_not_the_cached_pretraining(
     ):
         trained.clear()
         with pytest.raises(SystemExit) as e:
-            reproduce_ngsim.main([*argv, "--finetune-set", bad, "--write", str(doc)])
+            cli.main([*argv, "--finetune-set", bad, "--write", str(doc)])
         assert e.value.code == 2
         assert says in capsys.readouterr().err.strip().splitlines()[-1]
         assert not trained and not doc.exists()
