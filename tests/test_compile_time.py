@@ -4,18 +4,16 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import pytest
 
 from tests.conftest import REPO
-from tests.test_reproduce import TINY_MODEL_SETS
+from tests.helpers import TINY_MODEL_SETS, load_script
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-import compile_time  # noqa: E402
+compile_time = load_script("compile_time")
+train_step = load_script("train_step")  # what compile_time.main imports by name
 
 
 def test_hlo_counts_counts_instructions_and_while_loops():
@@ -55,13 +53,11 @@ def test_compile_time_reports_the_four_pieces(capsys, monkeypatch):
 def test_benchmark_batches_come_from_a_config_with_its_own_split_list():
     # configs/ngsim.py lists the US-101 scenes by name; the benchmarks window the bundled SUMO
     # scenes, which that list does not name, and used to stop with "not assigned".
-    from train_step import bundled_samples
-
     from cdstraj_jax.config import load_config
 
     cfg = load_config(str(REPO / "configs" / "ngsim.py"), [])
     assert cfg.data.split_scenes is not None
-    with bundled_samples(cfg) as ds:
+    with train_step.bundled_samples(cfg) as ds:
         assert ds.num_samples("train") > 0
         batch = next(ds.batches("train", 4, seed=0))
     assert batch["hist"].shape[0] == 4 and batch["hist"].shape[-2:] == (cfg.data.hist_len, 2)

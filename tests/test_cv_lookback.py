@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-
 import chex
 import numpy as np
 import pytest
@@ -12,10 +10,10 @@ from cdstraj_jax.config import Config, DataConfig
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
 from cdstraj_jax.data.schema import concat_tracks
 from cdstraj_jax.evaluation.evaluate import evaluate_baseline
-from tests.conftest import REPO, build_tracks, straight_agent
+from tests.conftest import build_tracks, straight_agent
+from tests.helpers import load_script
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-import cv_lookback  # noqa: E402
+cv_lookback = load_script("cv_lookback")
 
 CFG = DataConfig(shard_size=16, split_fractions=(0.5, 0.25, 0.25))
 

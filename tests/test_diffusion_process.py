@@ -21,6 +21,7 @@ from cdstraj_jax.diffusion import (
     q_sample,
 )
 from cdstraj_jax.errors import InputError
+from tests.helpers import gaussian_eps, gaussian_oracle
 
 SCHED = make_schedule("linear", 100)
 
@@ -83,20 +84,6 @@ def test_posterior_at_t0_is_x0():
     mean, var, log_var = posterior(SCHED, x0, jnp.array([[5.0, -5.0]]), jnp.array([0]))
     chex.assert_trees_all_close(mean, x0, atol=1e-6)
     assert float(var[0, 0]) == 0.0 and np.isfinite(float(log_var[0, 0]))
-
-
-def gaussian_eps(schedule, mu, s):
-    """The optimal ε for x_0 ~ N(mu, s²): E[ε | x_t] = √(1−ᾱ_t)(x_t − √ᾱ_t μ)/(ᾱ_t s² + 1 − ᾱ_t).
-
-    (x_t = √ᾱ x_0 + √(1−ᾱ) ε is jointly Gaussian with ε: Cov(ε, x_t) = √(1−ᾱ),
-    Var(x_t) = ᾱ s² + 1 − ᾱ.) ``t`` is a scalar or one step per leading axis of ``x``.
-    """
-
-    def eps_fn(x, t, context):
-        ab = schedule.alpha_bars[t].reshape(t.shape + (1,) * (x.ndim - t.ndim))
-        return (x - jnp.sqrt(ab) * mu) * jnp.sqrt(1 - ab) / (ab * s**2 + 1 - ab)
-
-    return eps_fn
 
 
 def test_eps_loss_of_optimal_eps_is_posterior_variance():
@@ -177,23 +164,6 @@ def test_predict_x0_scalar_t(t):
     x = jnp.ones((2, 3))
     out = predict_x0(SCHED, x, jnp.int32(t), jnp.zeros_like(x))
     np.testing.assert_allclose(np.asarray(out), 1 / float(SCHED.sqrt_alpha_bars[t]), rtol=1e-6)
-
-
-def gaussian_oracle(schedule, mu, s, prediction):
-    """The Bayes-optimal output E[y | x_t] of each parametrization, for x_0 ~ N(mu, s²).
-
-    y is linear in (x_0, ε) and x_t fixes one combination of them, so E[y | x_t] is the same
-    combination of E[x_0 | x_t] and E[ε | x_t].
-    """
-    eps_fn = gaussian_eps(schedule, mu, s)
-
-    def fn(x, t, context):
-        ab = schedule.alpha_bars[t].reshape(t.shape + (1,) * (x.ndim - t.ndim))
-        eps = eps_fn(x, t, context)
-        x0 = (x - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
-        return {"eps": eps, "x0": x0, "v": jnp.sqrt(ab) * eps - jnp.sqrt(1 - ab) * x0}[prediction]
-
-    return fn
 
 
 @pytest.mark.parametrize("prediction", PREDICTIONS)

@@ -22,7 +22,7 @@ from cdstraj_jax.diffusion import (
     standard_normal,
 )
 from cdstraj_jax.errors import InputError
-from tests.test_diffusion_process import gaussian_eps, gaussian_oracle
+from tests.helpers import gaussian_eps, gaussian_oracle
 
 # Per-dimension data distribution x_0 ~ N(MU, S²) for one sample of shape (2, 4).
 MU = np.array([[1.5, -1.0, 0.0, 3.0], [0.5, 2.0, -2.5, 0.25]])

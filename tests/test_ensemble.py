@@ -19,7 +19,7 @@ from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.evaluate import best_mode, mixture_mean, point_nll
 from cdstraj_jax.models import cdstraj as model
-from tests.test_models import TINY
+from tests.helpers import TINY
 
 E, B, M, F = 3, 4, 6, 5
 
@@ -118,7 +118,7 @@ def test_stack_refuses_another_architecture_or_a_single_run():
 
 
 def test_both_strategies_predict_the_same_and_a_third_is_refused():
-    from tests.test_models import assert_outputs_close, synthetic_batch
+    from tests.helpers import assert_outputs_close, synthetic_batch
 
     members = [model.init(jax.random.key(s), TINY) for s in (0, 1)]
     e = ens.stack(members, ["runs/a", "runs/b"])

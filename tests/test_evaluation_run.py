@@ -15,7 +15,7 @@ from cdstraj_jax.data.dataset import SampleDataset, write_samples
 from cdstraj_jax.data.windows import to_scene
 from cdstraj_jax.training import loop
 from tests.conftest import tiny_tracks
-from tests.test_training import CFG, DATA_CFG
+from tests.helpers import CFG, DATA_CFG
 
 
 @pytest.fixture(scope="module")

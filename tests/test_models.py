@@ -20,8 +20,6 @@ from cdstraj_jax.config import (
     ABLATIONS,
     Config,
     DataConfig,
-    DiffusionConfig,
-    ModelConfig,
     ablation,
     override,
 )
@@ -29,27 +27,7 @@ from cdstraj_jax.diffusion import TIMESTEP_SPACINGS
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.models import cdstraj as cdstraj_module
 from cdstraj_jax.training import losses
-
-TINY = Config(
-    model=ModelConfig(
-        embed_dim=8,
-        encoder_dim=16,
-        num_heads=2,
-        head_dim=8,
-        decoder_dim=16,
-        context_dim=16,
-        context_layers=1,
-        context_heads=2,
-        context_ffn_dim=32,
-        denoiser_hidden=(32, 32),
-        time_embed_dim=8,
-        omega_dim=16,
-        max_neighbours=8,
-    ),
-    diffusion=DiffusionConfig(
-        num_steps=10, max_neighbours=4, num_units=3, train_units=2, sampler_steps=2
-    ),
-)
+from tests.helpers import TINY, assert_outputs_close, synthetic_batch, train_inputs
 
 # Golden parameter counts of the default config (the STDAN/BAT sizes) and its ablations.
 GOLDEN = {
@@ -61,63 +39,6 @@ GOLDEN = {
     "E": 1_111_867,
     "G": 1_029_760,  # B and D together: F − 22,720 − 62,272
 }
-
-
-def synthetic_batch(b=4, *, n=39, h=16, f=25, occupied=5, seed=0):
-    """A random batch in the format of ``SampleDataset.batches``: straight-ish vehicles in
-    three lanes, neighbours in random slots with unique ids, some with late-starting histories
-    and early-ending futures."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(-h + 1, f + 1) * 0.2
-    keys = (
-        "hist",
-        "hist_mask",
-        "fut",
-        "fut_mask",
-        "nbr_id",
-        "nbr_hist",
-        "nbr_hist_mask",
-        "nbr_fut",
-        "nbr_fut_mask",
-        "lat_maneuver",
-        "lon_maneuver",
-    )
-    out = {k: [] for k in keys}
-    for _ in range(b):
-        v, lat = rng.uniform(5, 15), rng.normal() * 0.3
-        traj = np.stack([v * t, lat * t + 0.05 * rng.normal() * t**2], -1).astype(np.float32)
-        traj -= traj[h - 1]
-        fm = np.ones(f, bool)
-        fm[rng.integers(10, f + 1) :] = False
-        ids = -np.ones(n, np.int64)
-        nh, nf = np.zeros((n, h, 2), np.float32), np.zeros((n, f, 2), np.float32)
-        nhm, nfm = np.zeros((n, h), bool), np.zeros((n, f), bool)
-        for s, slot in enumerate(rng.choice(n, occupied, replace=False)):
-            ids[slot] = 100 + s
-            x0, y0 = rng.uniform(-30, 30), rng.choice([-3.7, 0.0, 3.7]) + 0.3 * rng.normal()
-            vv = rng.uniform(5, 15) - v
-            tr = np.stack([x0 + vv * t, y0 + 0.1 * rng.normal() * t], -1)
-            start, stop = rng.integers(0, 6), rng.integers(5, f + 1)
-            nh[slot, start:], nhm[slot, start:] = tr[:h][start:], True
-            nf[slot, :stop], nfm[slot, :stop] = tr[h:][:stop], True
-        vals = (
-            traj[:h],
-            np.ones(h, bool),
-            traj[h:],
-            fm,
-            ids,
-            nh,
-            nhm,
-            nf,
-            nfm,
-            np.int8(rng.integers(0, 3)),
-            np.int8(rng.integers(0, 2)),
-        )
-        for k, val in zip(keys, vals, strict=True):
-            out[k].append(val)
-    batch = {k: np.stack(v) for k, v in out.items()}
-    batch["sample_mask"] = np.ones(b, bool)
-    return batch
 
 
 def run(params, batch, key, **kw):
@@ -141,13 +62,6 @@ def total_and_nll_grads(params, x):
 
     jac = jax.jacrev(terms)(params)
     return jax.tree.map(lambda g: g[0], jac), jax.tree.map(lambda g: g[1], jac)
-
-
-def train_inputs(batch):
-    """Everything ``apply(train=True)`` and the losses read, as JAX arrays."""
-    arrays = models.model_inputs(batch, train=True)
-    arrays.update({k: jnp.asarray(batch[k]) for k in cdstraj_module.LOSS_KEYS})
-    return arrays
 
 
 def expected_param_count(cfg: Config) -> int:
@@ -191,16 +105,6 @@ def tiny_params():
 @pytest.fixture(scope="module")
 def batch():
     return synthetic_batch(4)
-
-
-def assert_outputs_close(a, b, atol=1e-5, rtol=1e-5, fields=None):
-    for name in fields or [f.name for f in dataclasses.fields(a)]:
-        x, y = getattr(a, name), getattr(b, name)
-        assert (x is None) == (y is None), name
-        if x is not None:
-            np.testing.assert_allclose(
-                np.asarray(x), np.asarray(y), atol=atol, rtol=rtol, err_msg=name
-            )
 
 
 TARGET_FIELDS = ["mode_log_probs", "lat_log_probs", "lon_log_probs", "mu", "sigma", "rho"]

@@ -18,7 +18,7 @@ import pytest
 
 from cdstraj_jax import models
 from cdstraj_jax.training import losses
-from tests.test_models import TINY, synthetic_batch, train_inputs
+from tests.helpers import TINY, synthetic_batch, train_inputs
 
 STEPS = 300
 

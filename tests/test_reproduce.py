@@ -4,7 +4,6 @@ benchmarks/schedules.py."""
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -14,38 +13,9 @@ import pytest
 from cdstraj_jax.experiments import cli, plan, render, runs, scores, tables
 from cdstraj_jax.experiments import data as ex_data
 from cdstraj_jax.experiments.drift import MISSING, config_drift
-from tests.conftest import REPO
+from tests.helpers import TINY_SETS, load_script
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-import schedules  # noqa: E402
-
-# A tiny model, as the scripts' --set overrides (tests/test_compile_time.py uses it too).
-TINY_MODEL_SETS = [
-    "model.embed_dim=8",
-    "model.encoder_dim=16",
-    "model.num_heads=2",
-    "model.head_dim=8",
-    "model.decoder_dim=16",
-    "model.context_dim=16",
-    "model.context_layers=1",
-    "model.context_ffn_dim=32",
-    "model.denoiser_hidden=[32]",
-    "model.omega_dim=16",
-    "diffusion.max_neighbours=4",
-    "diffusion.train_units=2",
-    "diffusion.num_units=4",
-    "diffusion.sampler_steps=3",
-]
-# With a sparse windowing and one epoch a stage: the whole pipeline in about a minute on 2 cores.
-TINY_SETS = [
-    "data.t0_stride=20",
-    "data.eval_t0_stride=10",
-    "train.mse_epochs=1",
-    "train.nll_epochs=1",
-    *TINY_MODEL_SETS,
-    "train.val_num_units=2",
-    "train.tensorboard=false",
-]
+schedules = load_script("schedules")
 
 
 def fake_record(name, rmse, *, seed=0, nll=2.0, model=None):

@@ -3,14 +3,11 @@ start (its own file, so that its two trainings run beside tests/test_reproduce.p
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 
-from tests.conftest import REPO
+from tests.helpers import load_script
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-import schedules  # noqa: E402
+schedules = load_script("schedules")
 
 
 def test_schedule_study_from_the_start_refuses_a_base_it_cannot_train(tmp_path, capsys):

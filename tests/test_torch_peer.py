@@ -8,19 +8,14 @@ optional benchmark dependency: ``pip install torch==2.13.0``).
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import jax
 import pytest
 
 from cdstraj_jax.models import cdstraj
+from tests.helpers import TINY, load_script, synthetic_batch
 
 torch = pytest.importorskip("torch")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import torch_cdstraj  # noqa: E402
-
-from tests.test_models import TINY, synthetic_batch  # noqa: E402
+torch_cdstraj = load_script("torch_cdstraj")
 
 
 def test_same_network_same_outputs():

@@ -17,35 +17,16 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.cli import main
-from cdstraj_jax.config import DataConfig, TrainConfig, override, refit
+from cdstraj_jax.config import override, refit
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.training import loop
 from cdstraj_jax.training.checkpoint import Checkpointer
 from cdstraj_jax.training.summary import summarize_run
 from tests.conftest import tiny_tracks
-from tests.test_models import TINY
+from tests.helpers import CFG, DATA_CFG
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-DATA_CFG = DataConfig(t0_stride=4, split_fractions=(0.6, 0.2, 0.2))
-CFG = dataclasses.replace(
-    TINY,
-    name="tiny",
-    data=DATA_CFG,
-    train=TrainConfig(
-        batch_size=16,
-        eval_batch_size=32,
-        mse_epochs=1,
-        nll_epochs=1,
-        warmup_steps=2,
-        log_every_steps=1,
-        checkpoint_every_steps=3,
-        val_num_units=2,
-        mirror_prob=0.5,
-    ),
-)
 
 
 @pytest.fixture(scope="module")
@@ -196,7 +177,7 @@ SHARDED = textwrap.dedent(
     sys.path.insert(0, {repo!r})
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.training import loop
-    from tests.test_training import CFG
+    from tests.helpers import CFG
     assert len(jax.devices()) == 2
     ds = SampleDataset({samples!r})
     _, batch = next(loop.train_batch(ds, CFG, 0))
@@ -234,7 +215,7 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path, samples):
     cfg_file.write_text(
         "import dataclasses, sys\n"
         f"sys.path.insert(0, {REPO!r})\n"
-        "from tests.test_training import CFG\n"
+        "from tests.helpers import CFG\n"
         "def get_config():\n"
         "    return dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, nll_epochs=50))\n"
     )
