@@ -20,7 +20,6 @@ from cdstraj_jax.diffusion import (
     prediction_target,
     q_sample,
 )
-from cdstraj_jax.errors import InputError
 from tests.helpers import gaussian_eps, gaussian_oracle
 
 SCHED = make_schedule("linear", 100)
@@ -228,9 +227,9 @@ def test_eps_loss_is_denoising_loss_of_eps():
 
 def test_unknown_prediction_is_refused():
     x0 = jnp.zeros((2, 2))
-    with pytest.raises(InputError, match="unknown prediction 'score'"):
+    with pytest.raises((ValueError, TypeError), match="unknown prediction 'score'"):
         denoising_loss(lambda x, t, c: x, SCHED, x0, jax.random.key(0), prediction="score")
-    with pytest.raises(InputError, match="unknown prediction"):
+    with pytest.raises((ValueError, TypeError), match="unknown prediction"):
         as_eps(lambda x, t, c: x, SCHED, "x_0")
 
 

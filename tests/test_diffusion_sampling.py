@@ -1,7 +1,9 @@
 """Reverse diffusion: exactness against closed-form Gaussian chains, DDIM/DDPM equivalence,
-timesteps, tracing/compilation behaviour, the prepared (hoisted) path and the sampler registry."""
+timesteps, tracing/compilation behaviour, the prepared (hoisted) path and samplers as values."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import chex
 import jax
@@ -10,18 +12,17 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.diffusion import (
+    DDIM,
+    DDPM,
     PREDICTIONS,
-    SAMPLERS,
-    Sampler,
     as_eps,
     clip_denoised,
     inference_timesteps,
     make_schedule,
-    register_sampler,
     sample,
+    sampler_from_name,
     standard_normal,
 )
-from cdstraj_jax.errors import InputError
 from tests.helpers import gaussian_eps, gaussian_oracle
 
 # Per-dimension data distribution x_0 ~ N(MU, S²) for one sample of shape (2, 4).
@@ -97,9 +98,7 @@ def test_matches_exact_gaussian_chain(kind, n, method, steps, eta):
         jax.random.key(0),
         MU.shape,
         num_samples=K,
-        method=method,
-        num_inference_steps=steps,
-        eta=eta,
+        sampler=sampler_from_name(method, steps=steps, eta=eta),
     )
     ts, ps = inference_timesteps(n, steps)
     mean, std = exact_chain(sched.betas, ts, ps, method=method, eta=eta)
@@ -118,8 +117,7 @@ def test_reproduces_known_gaussian(method, steps):
         jax.random.key(1),
         MU.shape,
         num_samples=K,
-        method=method,
-        num_inference_steps=steps,
+        sampler=sampler_from_name(method, steps=steps),
     )
     assert_matches(x, MU, S, mean_tol=0.03, std_tol=0.03)
 
@@ -130,16 +128,14 @@ def test_ddim_eta1_full_equals_ddpm():
     sched = make_schedule("linear", 100)
     eps_fn = gaussian_eps(sched, MU, S)
     kw = dict(num_samples=K, context=None)
-    a = sample(eps_fn, sched, jax.random.key(2), MU.shape, method="ddpm", **kw)
-    b = sample(eps_fn, sched, jax.random.key(2), MU.shape, method="ddim", eta=1.0, **kw)
+    a = sample(eps_fn, sched, jax.random.key(2), MU.shape, sampler=DDPM(), **kw)
+    b = sample(eps_fn, sched, jax.random.key(2), MU.shape, sampler=DDIM(None, eta=1.0), **kw)
     b2 = sample(
         eps_fn,
         sched,
         jax.random.key(2),
         MU.shape,
-        method="ddim",
-        eta=1.0,
-        num_inference_steps=100,
+        sampler=DDIM(100, eta=1.0),
         **kw,
     )
     chex.assert_trees_all_close(a, b, b2, atol=1e-4, rtol=1e-4)
@@ -188,21 +184,25 @@ def test_no_retrace_on_second_call():
     assert traces == first
     assert not np.allclose(np.asarray(x1), np.asarray(x2))
     # A traced eta sweeps DDIM without recompiling.
-    kw = dict(num_samples=3, prepare_fn=prepare_fn, method="ddim", num_inference_steps=5)
-    for eta in (0.3, 0.7):
+    kw = dict(num_samples=3, prepare_fn=prepare_fn)
+    for eta in (0.3, 0.7, jnp.float32(0.5)):
         sample(
             eps_fn,
             sched,
             jax.random.key(0),
             (2,),
             context=jnp.float32(0.1),
-            eta=jnp.float32(eta),
+            sampler=DDIM(5, eta=eta),
             **kw,
         )
     assert traces["eps"] == first["eps"] + 1
+    # eta = 0 draws no noise: another program.
+    sample(eps_fn, sched, jax.random.key(0), (2,), context=jnp.float32(0.1), sampler=DDIM(5), **kw)
+    assert traces["eps"] == first["eps"] + 2
+    kw["sampler"] = DDIM(5, eta=0.3)
     # A different static argument (shape) does retrace.
     sample(eps_fn, sched, jax.random.key(0), (5,), context=jnp.float32(0.1), **kw)
-    assert traces["eps"] == first["eps"] + 2
+    assert traces["eps"] == first["eps"] + 3
 
 
 def test_pytree_eps_fn_new_params_do_not_retrace():
@@ -231,7 +231,7 @@ def test_pytree_eps_fn_new_params_do_not_retrace():
 def test_jit_and_nonjit_agree(method, steps, eta):
     sched = make_schedule("cosine", 6)
     eps_fn = gaussian_eps(sched, MU, S)
-    kw = dict(num_samples=16, method=method, num_inference_steps=steps, eta=eta)
+    kw = dict(num_samples=16, sampler=sampler_from_name(method, steps=steps, eta=eta))
     jitted = sample(eps_fn, sched, jax.random.key(3), MU.shape, **kw)
     with jax.disable_jit():
         eager = sample(eps_fn, sched, jax.random.key(3), MU.shape, **kw)
@@ -242,7 +242,7 @@ def test_nested_jit_and_vmap_over_keys():
     # Under a user's jit, and vmapped over keys, it is the same function of the key.
     sched = make_schedule("cosine", 6)
     eps_fn = gaussian_eps(sched, MU, S)
-    kw = dict(num_samples=16, method="ddim", num_inference_steps=3, eta=0.5)
+    kw = dict(num_samples=16, sampler=DDIM(3, eta=0.5))
     keys = jax.random.split(jax.random.key(4), 2)
     direct = sample(eps_fn, sched, keys[1], MU.shape, **kw)
     outer = jax.jit(lambda k: sample(eps_fn, sched, k, MU.shape, **kw))(keys[1])
@@ -280,7 +280,12 @@ def test_final_step_adds_no_noise():
     x_T = jax.random.normal(jax.random.split(key)[0], (4, 3))
     for method in ("ddpm", "ddpm_beta", "ddim"):
         x = sample(
-            lambda x, t, c: jnp.zeros_like(x), sched, key, (3,), num_samples=4, method=method
+            lambda x, t, c: jnp.zeros_like(x),
+            sched,
+            key,
+            (3,),
+            num_samples=4,
+            sampler=sampler_from_name(method),
         )
         chex.assert_trees_all_close(x, x_T / np.sqrt(0.7), atol=1e-6)
 
@@ -310,48 +315,91 @@ def test_prepared_path_equals_naive():
     chex.assert_trees_all_close(a, b, atol=1e-5, rtol=1e-5)
 
 
-def test_register_sampler():
-    def factory(schedule, timesteps, prev, eta):
-        coeffs = {"t": jnp.asarray(timesteps, jnp.float32)}
-        return Sampler(coeffs=coeffs, update=lambda x, e, c, z: x + c["t"], stochastic=False)
+@dataclasses.dataclass(frozen=True)
+class AddT:
+    """A user's own sampler: the protocol's four members, no registry (x_prev = x_t + t)."""
 
-    register_sampler("add_t_test_only", factory, overwrite=True)
-    try:
-        sched = make_schedule("linear", 10)
-        x = sample(
-            lambda x, t, c: x,
-            sched,
-            jax.random.key(0),
-            (2,),
-            num_samples=3,
-            method="add_t_test_only",
-            num_inference_steps=5,
+    steps: int
+    stochastic = False
+
+    def timesteps(self, num_steps):
+        return inference_timesteps(num_steps, self.steps)
+
+    def coefficients(self, schedule, timesteps, prev):
+        return {"t": jnp.asarray(timesteps, jnp.float32) * schedule.betas[0] / schedule.betas[0]}
+
+    def update(self, x_t, eps, c, noise):
+        assert noise is None
+        return x_t + c["t"]
+
+
+def test_a_users_own_sampler_is_a_small_class():
+    sched = make_schedule("linear", 10)
+    x = sample(lambda x, t, c: x, sched, jax.random.key(0), (2,), num_samples=3, sampler=AddT(5))
+    x_T = jax.random.normal(jax.random.split(jax.random.key(0))[0], (3, 2))
+    ts, _ = inference_timesteps(10, 5)
+    chex.assert_trees_all_close(x, x_T + ts.sum(), atol=1e-5)
+
+
+def test_sampler_fields_static_or_traced():
+    # Structural fields are treedef metadata; η is a leaf.
+    leaves, treedef = jax.tree_util.tree_flatten(DDIM(10, eta=0.5, spacing="leading"))
+    assert leaves == [0.5]
+    again = jax.tree_util.tree_unflatten(treedef, [jnp.float32(0.25)])
+    assert (again.steps, again.spacing, again.stochastic) == (10, "leading", True)
+    assert jax.tree_util.tree_leaves(DDPM(20, variance="beta")) == []
+    assert not DDIM(10).stochastic and DDIM(10, eta=jnp.float32(0.0)).stochastic
+    # A traced eta = 0 draws noise but scales it by 0: the deterministic samples.
+    sched = make_schedule("linear", 20)
+    f = lambda x, t, c: 0.1 * x  # noqa: E731
+    a = sample(f, sched, jax.random.key(1), (3,), num_samples=4, sampler=DDIM(5))
+    b = sample(f, sched, jax.random.key(1), (3,), num_samples=4, sampler=DDIM(5, jnp.float32(0)))
+    chex.assert_trees_all_close(a, b, atol=1e-6)
+
+
+def test_vmap_over_eta_equals_separate_calls():
+    sched = make_schedule("cosine", 30)
+    eps_fn = gaussian_eps(sched, MU, S)
+
+    def run(eta):
+        return sample(
+            eps_fn, sched, jax.random.key(2), MU.shape, num_samples=8, sampler=DDIM(6, eta)
         )
-        x_T = jax.random.normal(jax.random.split(jax.random.key(0))[0], (3, 2))
-        ts, _ = inference_timesteps(10, 5)
-        chex.assert_trees_all_close(x, x_T + ts.sum(), atol=1e-5)
-        with pytest.raises(InputError, match="already registered"):
-            register_sampler("add_t_test_only", factory)
-    finally:
-        SAMPLERS.pop("add_t_test_only")
+
+    etas = jnp.array([0.2, 0.9], jnp.float32)
+    stacked = jax.vmap(run)(etas)
+    for i, eta in enumerate((0.2, 0.9)):
+        # cosine's small ᾱ at the noisiest step amplifies a batched op's last-bit differences
+        chex.assert_trees_all_close(stacked[i], run(eta), atol=1e-4, rtol=1e-4)
+
+
+def test_eps_fn_of_the_wrong_shape_is_refused():
+    sched = make_schedule("linear", 10)
+    with pytest.raises(
+        ValueError, match=r"eps_fn returned shape \(3,\) for an x_t of shape \(2,\)"
+    ):
+        sample(lambda x, t, c: jnp.zeros(3), sched, jax.random.key(0), (2,), num_samples=2)
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"method": "euler"}, "unknown sampling method"),
-        ({"num_inference_steps": 0}, "num_inference_steps"),
-        ({"num_inference_steps": 11}, "num_inference_steps"),
+        ({"sampler": "euler"}, "unknown sampler 'euler'"),
+        ({"sampler": lambda: DDIM(0)}, "steps must be a positive int"),
+        ({"sampler": lambda: DDPM(11)}, r"num_inference_steps must be an int in \[1, 10\]"),
         ({"num_samples": 0}, "num_samples"),
-        ({"method": "ddpm", "eta": 0.5}, "DDIM parameter"),
-        ({"method": "ddim", "eta": -1.0}, "eta"),
-        ({"timestep_spacing": "random"}, "spacing"),
+        ({"sampler": lambda: sampler_from_name("ddpm", eta=0.5)}, "DDIM parameter"),
+        ({"sampler": lambda: DDIM(5, eta=-1.0)}, "eta must be finite"),
+        ({"sampler": lambda: DDIM(5, spacing="random")}, "spacing"),
+        ({"sampler": lambda: DDPM(variance="x")}, "variance"),
     ],
 )
 def test_errors(kwargs, match):
     sched = make_schedule("linear", 10)
     kw = {"num_samples": 2} | kwargs
-    with pytest.raises(InputError, match=match):
+    with pytest.raises(ValueError, match=match):
+        if callable(kw.get("sampler")):
+            kw["sampler"] = kw["sampler"]()
         sample(lambda x, t, c: x, sched, jax.random.key(0), (2,), **kw)
 
 
@@ -373,7 +421,7 @@ def test_sampler_noise_uses_unrolled_hash_on_cpu():
     sched = make_schedule("linear", 4)
     jaxpr = str(
         jax.make_jaxpr(
-            lambda k: sample(lambda x, t, c: x, sched, k, (3,), num_samples=2, method="ddpm")
+            lambda k: sample(lambda x, t, c: x, sched, k, (3,), num_samples=2, sampler=DDPM())
         )(jax.random.key(0))
     )
     # On CPU the noise comes from the unrolled hash, not jax.random's random_bits primitive.
@@ -395,7 +443,7 @@ def test_clip_denoised_is_exact_where_it_does_not_bind(method):
     # last steps' x̂_0 — the clipped sampler gives the same samples (same key) to float error.
     sched = make_schedule("linear", 100)
     eps = gaussian_eps(sched, MU, S)
-    kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
+    kw = dict(num_samples=64, sampler=DDPM() if method == "ddpm" else DDIM(20))
     plain = sample(eps, sched, jax.random.key(3), MU.shape, **kw)
     clipped = sample(clip_denoised(eps, sched, 50.0), sched, jax.random.key(3), MU.shape, **kw)
     chex.assert_trees_all_close(clipped, plain, atol=2e-4, rtol=1e-4)
@@ -409,7 +457,7 @@ def test_clip_denoised_bounds_a_bad_estimator():
     def zero_eps(x, t, context):
         return jnp.zeros_like(x)
 
-    kw = dict(num_samples=256, method="ddim", num_inference_steps=10)
+    kw = dict(num_samples=256, sampler=DDIM(10))
     wild = sample(zero_eps, sched, jax.random.key(4), MU.shape, **kw)
     tame = sample(clip_denoised(zero_eps, sched, 3.0), sched, jax.random.key(4), MU.shape, **kw)
     assert float(jnp.max(jnp.abs(wild))) > 30.0
@@ -427,11 +475,7 @@ def test_clip_denoised_bounds_a_bad_estimator():
 )
 def test_wrapped_eps_pytree_does_not_retrace(wrap):
     sched = make_schedule("linear", 50)
-    f = jax.jit(
-        lambda e, k: sample(
-            e, sched, k, MU.shape, num_samples=2, method="ddim", num_inference_steps=5
-        )
-    )
+    f = jax.jit(lambda e, k: sample(e, sched, k, MU.shape, num_samples=2, sampler=DDIM(5)))
     traces = []
 
     def eps_fn(w, x, t, context):
@@ -450,7 +494,7 @@ def test_as_eps_samples_like_the_eps_oracle(method, prediction):
     # The three oracles are one function of x_t in three parametrizations, so through as_eps
     # every sampler takes the same steps from the same key.
     sched = make_schedule("linear", 100)
-    kw = dict(num_samples=64, method=method, num_inference_steps=None if method == "ddpm" else 20)
+    kw = dict(num_samples=64, sampler=DDPM() if method == "ddpm" else DDIM(20))
     ref = sample(gaussian_eps(sched, MU, S), sched, jax.random.key(5), MU.shape, **kw)
     fn = as_eps(gaussian_oracle(sched, MU, S, prediction), sched, prediction)
     got = sample(fn, sched, jax.random.key(5), MU.shape, **kw)
@@ -462,7 +506,5 @@ def test_as_eps_of_a_constant_x0_lands_on_it():
     sched = make_schedule("linear", 100)
     c = jnp.asarray(MU, jnp.float32)
     fn = as_eps(lambda x, t, context: c, sched, "x0")
-    out = sample(
-        fn, sched, jax.random.key(6), MU.shape, num_samples=8, method="ddim", num_inference_steps=10
-    )
+    out = sample(fn, sched, jax.random.key(6), MU.shape, num_samples=8, sampler=DDIM(10))
     chex.assert_trees_all_close(out, jnp.broadcast_to(c, out.shape), atol=1e-4)

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdstraj_jax.config import Config
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.evaluate import best_mode, mixture_mean, point_nll
@@ -22,6 +21,7 @@ from cdstraj_jax.models import cdstraj as model
 from tests.helpers import TINY
 
 E, B, M, F = 3, 4, 6, 5
+HOW = model.default_sampling(TINY)
 
 
 def _stacked_outputs(seed: int) -> model.Outputs:
@@ -87,8 +87,7 @@ def test_stack_puts_the_members_on_a_leading_axis():
     a = model.init(jax.random.key(0), TINY)
     b = model.init(jax.random.key(1), TINY)
     e = ens.stack([a, b], ["runs/a", "runs/b"])
-    shared = Config(data=TINY.data, model=TINY.model, diffusion=TINY.diffusion)
-    assert e.size == 2 and e.runs == ("runs/a", "runs/b") and e.config == shared
+    assert e.size == 2 and e.runs == ("runs/a", "runs/b") and e.arch == model.Architecture.of(TINY)
     for x, y, s in zip(
         jax.tree.leaves(a.state),
         jax.tree.leaves(b.state),
@@ -98,16 +97,22 @@ def test_stack_puts_the_members_on_a_leading_axis():
         assert s.shape == (2, *x.shape)
         np.testing.assert_array_equal(s[0], x)
         np.testing.assert_array_equal(s[1], y)
-    # Members may differ in training: a changed seed stacks, and is not in the static config.
-    seeded = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, seed=7))
-    c = model.Params(state=b.state, config=seeded)
-    assert ens.stack([c, a], ["runs/c", "runs/a"]).config == shared
+    # Members may differ in training and sampling: their parameters carry only the
+    # architecture, so a changed seed or schedule stacks as it is, with no stripping.
+    other = dataclasses.replace(
+        TINY,
+        train=dataclasses.replace(TINY.train, seed=7),
+        diffusion=dataclasses.replace(TINY.diffusion, schedule="cosine", sampler="ddpm"),
+    )
+    c = model.init(jax.random.key(7), other)
+    assert c.arch == a.arch
+    assert ens.stack([c, a], ["runs/c", "runs/a"]).arch == a.arch
 
 
 def test_stack_refuses_another_architecture_or_a_single_run():
     a = model.init(jax.random.key(0), TINY)
     wider = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, decoder_dim=24))
-    b = model.Params(state=a.state, config=wider)  # refused on its config, before any stacking
+    b = model.Params(state=a.state, arch=model.Architecture.of(wider))  # refused before stacking
     with pytest.raises(InputError) as e:
         ens.stack([a, b], ["runs/a", "runs/wide"])
     msg = str(e.value)
@@ -123,11 +128,11 @@ def test_both_strategies_predict_the_same_and_a_third_is_refused():
     members = [model.init(jax.random.key(s), TINY) for s in (0, 1)]
     e = ens.stack(members, ["runs/a", "runs/b"])
     batch, key = synthetic_batch(3), jax.random.key(5)
-    mapped = ens.predict_members(e, batch, key, strategy="map", return_units=True)
-    vmapped = ens.predict_members(e, batch, key, strategy="vmap", return_units=True)
+    mapped = ens.predict_members(e, batch, key, strategy="map", return_units=True, **HOW)
+    vmapped = ens.predict_members(e, batch, key, strategy="vmap", return_units=True, **HOW)
     assert_outputs_close(mapped, vmapped, atol=1e-5, rtol=1e-4)
-    alone = model.predict(members[1], batch, key)
+    alone = model.predict(members[1], batch, key, **HOW)
     np.testing.assert_allclose(mapped.mu[1], alone.mu, atol=1e-5, rtol=1e-4)
     assert ens.default_strategy() == ("map" if jax.default_backend() == "cpu" else "vmap")
     with pytest.raises(ValueError, match="strategy 'pmap': one of vmap, map"):
-        ens.predict_members(e, batch, key, strategy="pmap")
+        ens.predict_members(e, batch, key, strategy="pmap", **HOW)

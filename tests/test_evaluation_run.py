@@ -6,6 +6,8 @@ import dataclasses
 import importlib.util
 import json
 
+import chex
+import jax
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -13,6 +15,7 @@ import pytest
 from cdstraj_jax.cli import main
 from cdstraj_jax.data.dataset import SampleDataset, write_samples
 from cdstraj_jax.data.windows import to_scene
+from cdstraj_jax.models import default_sampling
 from cdstraj_jax.training import loop
 from tests.conftest import tiny_tracks
 from tests.helpers import CFG, DATA_CFG
@@ -504,7 +507,9 @@ def test_predict_and_plot_an_ensemble(run, run2, capsys, tmp_path, monkeypatch):
         idx = viz.pick_samples(arrays, 1, seed=0)
         one = {key: v[idx] for key, v in arrays.items()}
         one["sample_mask"] = np.ones(1, bool)
-        own = ens.predict_members(stacked, one, jax.random.key(0), return_units=True)
+        own = ens.predict_members(
+            stacked, one, jax.random.key(0), return_units=True, **default_sampling(cfg)
+        )
         shown = np.asarray(own.nbr_pred_mask[0, 0])[:, None, None, None]
         for e in range(2):
             want = np.where(shown, np.asarray(own.nbr_units[e, 0]), np.nan)
@@ -567,8 +572,12 @@ def test_the_readme_python_blocks_run_as_written(run, tmp_path, monkeypatch, cap
         exec(compile(block, "README.md", "exec"), namespace)
     out = capsys.readouterr().out
     assert "(20, 256, 25, 2)" in out and "(64, 6, 25, 2) (64, 6)" in out
-    assert "(64, 50, 25, 2)" in out
+    assert "(64, 50, 25, 2)" in out and "(2, 64, 6, 25, 2)" in out
     assert namespace["out"].mu.shape == (64, 6, 25, 2)
+    assert namespace["sweep"].shape == (3, 20, 256, 25, 2)
+    # the two schedules' predictions differ: the schedule reached the diffusion
+    both = np.asarray(namespace["both"])
+    assert not np.allclose(both[0], both[1])
 
 
 def test_predict_writes_k_target_futures_from_the_mixture(run, tmp_path, capsys):
@@ -598,3 +607,75 @@ def test_predict_writes_k_target_futures_from_the_mixture(run, tmp_path, capsys)
         main(["predict", *data, "--out", str(tmp_path / "x.parquet"), "--target-samples", "-1"])
         == 2
     )
+
+
+def test_one_trained_model_scores_samplers_and_a_vmap_over_schedules(run):
+    """A trained model, its architecture alone static: three samplers score it, and one
+    compiled call scores a stack of two schedules of its Γ, equal to the separate calls."""
+    import jax.numpy as jnp
+
+    from cdstraj_jax import diffusion
+    from cdstraj_jax.evaluation.evaluate import load_run
+    from cdstraj_jax.models import cdstraj as model
+
+    cfg, params, _ = load_run(run / "run")
+    batch = next(SampleDataset(run / "samples").batches("test", 8, shuffle=False, pad=True))
+    x, key, k = model.model_inputs(batch), jax.random.key(3), 3
+    gamma = cfg.diffusion.num_steps
+    samplers = [diffusion.DDPM(), diffusion.DDIM(2), diffusion.DDIM(2, eta=0.5)]
+    outs = [
+        model.predict(
+            params, batch, key, schedule=model.default_schedule(cfg), sampler=s, num_units=k
+        )
+        for s in samplers
+    ]
+    for o in outs:
+        assert np.all(np.isfinite(np.asarray(o.mu))) and np.all(np.isfinite(np.asarray(o.nbr_pred)))
+    assert not np.allclose(np.asarray(outs[0].nbr_pred), np.asarray(outs[1].nbr_pred))
+    assert not np.allclose(np.asarray(outs[1].nbr_pred), np.asarray(outs[2].nbr_pred))
+
+    schedules = [diffusion.make_schedule("linear", gamma), diffusion.make_schedule("cosine", gamma)]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *schedules)
+    traces = []
+
+    def one(schedule):
+        traces.append(1)
+        return model.apply(
+            params, x, key=key, train=False, schedule=schedule, sampler=samplers[1], num_units=k
+        )
+
+    both = jax.jit(jax.vmap(one))(stacked)
+    assert len(traces) == 1 and both.mu.shape[0] == 2
+    for i, s in enumerate(schedules):
+        alone = model.predict(params, batch, key, schedule=s, sampler=samplers[1], num_units=k)
+        chex.assert_trees_all_close(both.mu[i], alone.mu, atol=1e-4, rtol=1e-4)
+        chex.assert_trees_all_close(both.nbr_pred[i], alone.nbr_pred, atol=1e-4, rtol=1e-4)
+    assert not np.allclose(np.asarray(both.nbr_pred[0]), np.asarray(both.nbr_pred[1]))
+    # Another schedule or another η is traced, not a new program.
+    before = model.TRACE_COUNTS["predict"]
+    sched = schedules[1]
+    model.predict(params, batch, key, schedule=sched, sampler=diffusion.DDIM(2), num_units=k)
+    model.predict(params, batch, key, schedule=sched, sampler=diffusion.DDIM(2, 0.7), num_units=k)
+    assert model.TRACE_COUNTS["predict"] == before
+
+
+def test_evaluate_takes_the_sampling_flags(run, capsys):
+    """``--sampler/--inference-steps/--eta/--spacing/--units`` reach the sampler: another
+    sampler scores otherwise, the same flags score alike, and a bad one is one line, exit 2."""
+    base = ["evaluate", "--workdir", str(run / "run"), "--data", str(run / "samples"), "--json"]
+    flags = ["--sampler", "ddim", "--inference-steps", "3", "--eta", "0.5", "--units", "2"]
+    assert main(base + flags) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert main(base + flags) == 0
+    assert json.loads(capsys.readouterr().out)["nbr_min_ade_m"] == a["nbr_min_ade_m"]
+    assert main(base + ["--sampler", "ddpm", "--spacing", "leading", "--units", "2"]) == 0
+    b = json.loads(capsys.readouterr().out)
+    assert b["nbr_min_ade_m"] != a["nbr_min_ade_m"] and np.isfinite(b["nbr_min_ade_m"])
+    for bad, words in [
+        (["--inference-steps", "999"], ["--inference-steps", "999"]),
+        (["--sampler", "ddpm", "--eta", "0.5"], ["--sampler ddpm", "DDIM parameter"]),
+        (["--units", "0"], ["--units", "0"]),
+    ]:
+        assert main(base + bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and all(w in err[0] for w in words), err

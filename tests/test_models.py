@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cdstraj_jax import models
+from cdstraj_jax import diffusion, models
 from cdstraj_jax.config import (
     ABLATIONS,
     Config,
@@ -40,15 +40,20 @@ GOLDEN = {
     "G": 1_029_760,  # B and D together: F − 22,720 − 62,272
 }
 
+INFER = models.default_sampling(TINY)
+"""How a tiny model samples at inference (its config's schedule, sampler and K)."""
+TRAIN = models.default_sampling(TINY, train=True)
+"""... and in training (``diffusion.train_units``)."""
+
 
 def run(params, batch, key, **kw):
     """``predict`` with the static arguments every tiny-config test shares (one compile)."""
-    return models.predict(params, batch, key, return_units=True, **kw)
+    return models.predict(params, batch, key, return_units=True, **{**INFER, **kw})
 
 
 @jax.jit
 def train_apply(params, x, key):
-    return models.apply(params, x, key=key, train=True)
+    return models.apply(params, x, key=key, train=True, **TRAIN)
 
 
 @jax.jit
@@ -56,7 +61,7 @@ def total_and_nll_grads(params, x):
     """Gradients of the training objective and of the target's NLL alone (one compile)."""
 
     def terms(p):
-        out = models.apply(p, x, key=jax.random.key(0), train=True)
+        out = models.apply(p, x, key=jax.random.key(0), train=True, **TRAIN)
         total, parts = losses.total_loss(out, x)
         return jnp.stack([total, parts["nll"]])
 
@@ -241,7 +246,7 @@ def test_jit_and_eager_agree(tiny_params, batch):
     key = jax.random.key(11)
     jitted = run(tiny_params, batch, key)
     eager = models.apply(
-        tiny_params, models.model_inputs(batch), key=key, train=False, return_units=True
+        tiny_params, models.model_inputs(batch), key=key, train=False, return_units=True, **INFER
     )
     assert_outputs_close(jitted, eager, atol=1e-5, rtol=1e-4)
 
@@ -266,8 +271,7 @@ def test_predict_is_deterministic_in_the_key_and_samplers_run(tiny_params, batch
         tiny_params,
         batch,
         jax.random.key(0),
-        method="ddpm",
-        num_inference_steps=TINY.diffusion.num_steps,
+        sampler=diffusion.DDPM(),
     )
     assert cdstraj_module.TRACE_COUNTS["predict"] == traces + 1  # another sampler: a new trace
     assert np.all(np.isfinite(np.asarray(d.nbr_pred)))
@@ -321,7 +325,9 @@ def test_ablation_gradients_reach_every_parameter(switches, batch):
     x = train_inputs(batch)
 
     def loss(p):
-        return losses.total_loss(models.apply(p, x, key=jax.random.key(0), train=True), x)[0]
+        return losses.total_loss(models.apply(p, x, key=jax.random.key(0), train=True, **TRAIN), x)[
+            0
+        ]
 
     grads = jax.jit(jax.grad(loss))(params)
     assert all(np.any(np.asarray(g) != 0) for g in jax.tree.leaves(grads))
@@ -386,7 +392,7 @@ def test_clip_x0_bounds_the_units(tiny_params, batch):
         cfg = dataclasses.replace(
             TINY, diffusion=dataclasses.replace(TINY.diffusion, clip_x0=c, sampler="ddim")
         )
-        return dataclasses.replace(tiny_params, config=cfg)
+        return dataclasses.replace(tiny_params, arch=models.Architecture.of(cfg))
 
     key = jax.random.key(0)
     plain = run(with_clip(None), batch, key)
@@ -407,26 +413,29 @@ def test_clip_x0_bounds_the_units(tiny_params, batch):
 
 
 def test_timestep_spacing_reaches_the_sampler(tiny_params, batch):
-    """``diffusion.timestep_spacing`` picks the steps a strided DDIM visits (TINY: 2 of 10;
-    trailing 9, 4; leading 5, 0; linspace 9, 0): ``None`` is trailing, and each spacing gives
-    other units; an unknown one is refused when the model is built."""
-
-    def with_spacing(sp):
-        cfg = dataclasses.replace(
-            TINY, diffusion=dataclasses.replace(TINY.diffusion, timestep_spacing=sp)
-        )
-        return dataclasses.replace(tiny_params, config=cfg)
-
+    """The sampler's spacing picks the steps a strided DDIM visits (TINY: 2 of 10; trailing 9,
+    4; leading 5, 0; linspace 9, 0): a config's ``None`` is trailing, and each spacing gives
+    other units from one trained model; an unknown one is refused with its config key."""
+    steps = TINY.diffusion.sampler_steps
     key = jax.random.key(0)
-    units = {sp: run(with_spacing(sp), batch, key).nbr_units for sp in (None, *TIMESTEP_SPACINGS)}
-    chex.assert_trees_all_equal(units[None], units["trailing"])
+    units = {
+        sp: run(tiny_params, batch, key, sampler=diffusion.DDIM(steps, spacing=sp)).nbr_units
+        for sp in TIMESTEP_SPACINGS
+    }
+    default = models.default_sampler(TINY)
+    assert TINY.diffusion.timestep_spacing is None and default.spacing == "trailing"
+    chex.assert_trees_all_equal(
+        run(tiny_params, batch, key, sampler=default).nbr_units, units["trailing"]
+    )
     for a, b in [("trailing", "leading"), ("trailing", "linspace"), ("leading", "linspace")]:
         assert np.abs(np.asarray(units[a]) - np.asarray(units[b])).max() > 1e-3, (a, b)
     bad = dataclasses.replace(
         TINY, diffusion=dataclasses.replace(TINY.diffusion, timestep_spacing="uniform")
     )
-    with pytest.raises(InputError, match="diffusion.timestep_spacing 'uniform' is not one of"):
-        models.init(jax.random.key(0), bad)
+    with pytest.raises(
+        InputError, match="diffusion.sampler 'ddim': unknown timestep spacing 'uniform'"
+    ):
+        models.default_sampler(bad)
 
 
 def test_prediction_reaches_the_loss_and_the_sampler(tiny_params, batch):
@@ -437,7 +446,7 @@ def test_prediction_reaches_the_loss_and_the_sampler(tiny_params, batch):
 
     def with_prediction(p):
         cfg = dataclasses.replace(TINY, diffusion=dataclasses.replace(TINY.diffusion, prediction=p))
-        return dataclasses.replace(tiny_params, config=cfg)
+        return dataclasses.replace(tiny_params, arch=models.Architecture.of(cfg))
 
     key = jax.random.key(0)
     # None (ε) is TINY itself, so its loss and units reuse the compiles other tests share.

@@ -33,7 +33,12 @@ def test_tiny_model_overfits_four_samples():
     @jax.jit
     def step(params, opt_state, key):
         def objective(p):
-            return losses.total_loss(models.apply(p, x, key=key, train=True), x)
+            return losses.total_loss(
+                models.apply(
+                    p, x, key=key, train=True, **models.default_sampling(TINY, train=True)
+                ),
+                x,
+            )
 
         (_, terms), grads = jax.value_and_grad(objective, has_aux=True)(params)
         updates, opt_state = tx.update(grads, opt_state, params)

@@ -494,15 +494,16 @@ def test_ema_decay_warms_up_to_its_cap():
 
 
 def test_ema_update_is_the_polyak_average():
-    from cdstraj_jax.models.cdstraj import Params
+    from cdstraj_jax.models.cdstraj import Architecture, Params
 
-    ema = Params(state={"w": np.array([1.0, 2.0]), "b": np.array(4.0)}, config=CFG)
-    new = Params(state={"w": np.array([3.0, -2.0]), "b": np.array(0.0)}, config=CFG)
+    arch = Architecture.of(CFG)
+    ema = Params(state={"w": np.array([1.0, 2.0]), "b": np.array(4.0)}, arch=arch)
+    new = Params(state={"w": np.array([3.0, -2.0]), "b": np.array(0.0)}, arch=arch)
     out = loop.ema_update(ema, new, np.float32(0.75))
     chex.assert_trees_all_close(
         out.state, {"w": np.array([1.5, 1.0]), "b": np.array(3.0)}, atol=1e-6, rtol=0
     )
-    assert out.config is CFG
+    assert out.arch is arch
     with pytest.raises(InputError, match=r"train.ema_decay: 1.5 is not in \(0, 1\)"):
         bad = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, ema_decay=1.5))
         loop.init_state(bad, loop.make_optimizer(bad, 1))
