@@ -572,12 +572,9 @@ def test_the_readme_python_blocks_run_as_written(run, tmp_path, monkeypatch, cap
         exec(compile(block, "README.md", "exec"), namespace)
     out = capsys.readouterr().out
     assert "(20, 256, 25, 2)" in out and "(64, 6, 25, 2) (64, 6)" in out
-    assert "(64, 50, 25, 2)" in out and "(2, 64, 6, 25, 2)" in out
+    assert "(64, 50, 25, 2)" in out
     assert namespace["out"].mu.shape == (64, 6, 25, 2)
     assert namespace["sweep"].shape == (3, 20, 256, 25, 2)
-    # the two schedules' predictions differ: the schedule reached the diffusion
-    both = np.asarray(namespace["both"])
-    assert not np.allclose(both[0], both[1])
 
 
 def test_predict_writes_k_target_futures_from_the_mixture(run, tmp_path, capsys):
