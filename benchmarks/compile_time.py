@@ -72,9 +72,10 @@ def main(argv=None):
     state = loop.init_state(cfg, optimizer)
     key = jax.random.key(0)
     loss_fn = loop.make_loss_fn(cfg, "nll")
+    sampling = model.default_sampling(cfg, train=True)  # as the train step samples its units
 
     def forward(params, batch, key):
-        return loss_fn(model.apply(params, batch, key=key, train=True), batch)[0]
+        return loss_fn(model.apply(params, batch, key=key, train=True, **sampling), batch)[0]
 
     def gradient(params, batch, key):
         return jax.grad(forward)(params, batch, key)

@@ -2,7 +2,7 @@
 
 The model predicts residuals to a constant-velocity (CV) extrapolation of the target's and the
 neighbours' histories (``model.residual_to_cv``); ``model.cv_lookback_frames`` sets over how
-many frames its velocity is averaged (:func:`cdstraj_jax.models.cdstraj.constant_velocity`).
+many frames its velocity is averaged (:func:`cdstraj_jax.models.geometry.constant_velocity`).
 This script scores that extrapolation alone, as a predictor, on every split of a sample
 directory and for several lookbacks, with the same evaluator as the models (RMSE over the
 windows with a true position at each horizon). It also splits the 5 s error into the agent
@@ -35,7 +35,7 @@ def score(ds: SampleDataset, split: str, lookback: int, fut_len: int, sample_hz:
     """
     import jax.numpy as jnp
 
-    from cdstraj_jax.models.cdstraj import constant_velocity
+    from cdstraj_jax.models.geometry import constant_velocity
 
     acc = MetricAccumulator(fut_len, sample_hz)
     sq_xy, n_last = np.zeros(2), 0

@@ -16,6 +16,10 @@ Usage::
 
     python benchmarks/denoise.py --batch 32 --json
     python benchmarks/denoise.py --batch 256 --json --peer torch   # + the PyTorch loop, same run
+    python benchmarks/denoise.py --sampler ddim --inference-steps 10 --json
+
+``--sampler``, ``--inference-steps`` and ``--eta`` name a built-in sampler value
+(``diffusion.sampler_from_name``; ``--method`` is the old spelling of ``--sampler``).
 
 With ``--json`` it prints one JSON line per implementation run.
 """
@@ -34,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cdstraj_jax.diffusion import make_schedule, sample
+from cdstraj_jax.diffusion import SAMPLER_NAMES, make_schedule, sample, sampler_from_name
 
 EMBED_DIM = 32
 
@@ -229,6 +233,7 @@ def build(args):
     ``shard_map``; device ``i`` draws its ``K / devices`` samples from ``fold_in(key, i)``.
     """
     sched = make_schedule("linear", args.steps)
+    sampler = make_sampler(args)
     hoisted = not args.naive
 
     def run_local(params, context, key, num_samples):
@@ -246,9 +251,7 @@ def build(args):
             (context.shape[0], 2 * args.future),
             num_samples=num_samples,
             context=context,
-            method=args.method,
-            num_inference_steps=args.inference_steps,
-            eta=args.eta,
+            sampler=sampler,
             prepare_fn=prep,
             unroll=args.unroll,
             predraw_noise=args.predraw == "yes",
@@ -274,6 +277,21 @@ def build(args):
         return run_local(params, context, key, per_device)
 
     return jax.jit(jax.shard_map(shard, mesh=mesh, in_specs=(P(), P(), P()), out_specs=P("d")))
+
+
+def make_sampler(args):
+    """The sampler value of ``--sampler``, ``--inference-steps`` and ``--eta`` (trailing
+    spacing).
+
+    Raises:
+        SystemExit: an unknown sampler, η given to DDPM, or a bad step count.
+    """
+    try:
+        sampler = sampler_from_name(args.sampler, steps=args.inference_steps, eta=args.eta)
+        sampler.timesteps(args.steps)
+    except ValueError as e:
+        raise SystemExit(f"--sampler {args.sampler}: {e}") from None
+    return sampler
 
 
 def make_runner(args):
@@ -320,7 +338,7 @@ def result(args, times, compile_s, peak) -> dict:
         "batch": args.batch,
         "samples": args.samples,
         "steps": steps,
-        "method": args.method,
+        "method": args.sampler,
         "seconds": best,
         "median_seconds": float(np.median(times)),
         "compile_seconds": compile_s,
@@ -336,7 +354,7 @@ def result(args, times, compile_s, peak) -> dict:
         "prng": args.prng,
         "jax": jax.__version__,
     }
-    if args.method == "ddim":
+    if args.sampler == "ddim":
         res["eta"] = args.eta
     return res
 
@@ -351,7 +369,7 @@ def _peer_command(args) -> list[str]:
         f"--context={args.context}",
         f"--hidden={args.hidden}",
         f"--layers={args.layers}",
-        f"--method={args.method}",
+        f"--method={args.sampler}",  # the peer's flag
         f"--eta={args.eta}",
     ]
     if args.inference_steps is not None:
@@ -409,7 +427,13 @@ def parse_args(argv=None):
     p.add_argument("--context", type=int, default=128, help="context width C (128)")
     p.add_argument("--hidden", type=int, default=256, help="hidden width H (256)")
     p.add_argument("--layers", type=int, default=3, help="hidden layers L (3)")
-    p.add_argument("--method", default="ddpm", help="sampler: ddpm, ddpm_beta, ddim")
+    p.add_argument(
+        "--sampler",
+        "--method",
+        default="ddpm",
+        choices=SAMPLER_NAMES,
+        help="reverse sampler (ddpm; --method: the old spelling)",
+    )
     p.add_argument("--inference-steps", type=int, default=None, help="strided steps (DDIM)")
     p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (0)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs after compile (5)")

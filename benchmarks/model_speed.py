@@ -49,10 +49,11 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from denoise import timed  # noqa: E402
-from train_step import benchmark_config, bundled_samples  # noqa: E402
+from train_step import benchmark_config, bundled_samples, config_sampler  # noqa: E402
 
 from cdstraj_jax.data.dataset import SampleDataset  # noqa: E402
 from cdstraj_jax.models import cdstraj as model  # noqa: E402
+from cdstraj_jax.models import geometry  # noqa: E402
 from cdstraj_jax.training import loop  # noqa: E402
 
 CASES = (
@@ -131,7 +132,7 @@ def count_flops(fn, *args, trips: dict | None = None) -> int:
 
 def executed_trips(cfg, batch: dict, num_units: int) -> dict:
     """The chunks ``batch`` makes the model run: of the present neighbours it diffuses
-    (``cdstraj.present_units``: the nearest ``diffusion.max_neighbours`` present ones) and of
+    (``geometry.present_units``: the nearest ``diffusion.max_neighbours`` present ones) and of
     the present agents its encoder LSTM runs (``encoders.present_rows``)."""
     from cdstraj_jax.models import encoders
 
@@ -143,10 +144,8 @@ def executed_trips(cfg, batch: dict, num_units: int) -> dict:
     count = valid.sum(1)
     present = int(np.minimum(count, m_sel).sum())
     agents = int(np.asarray(batch["hist_mask"]).any(-1).sum() + np.minimum(count, c).sum())
-    if not hasattr(model, "diffusion_chunk"):  # a version that runs every slot: no such loops
-        return {}
     return {
-        "while": -(-present // model.diffusion_chunk(b * m_sel, num_units)),
+        "while": -(-present // geometry.diffusion_chunk(b * m_sel, num_units)),
         "cond_in_scan": -(-agents // encoders.present_chunk(b * (1 + c))),
     }
 
@@ -190,9 +189,9 @@ class JaxRunner:
             self.batch = model.model_inputs(batch)
             c = self.case
             self.kw = dict(
-                num_samples=cfg.diffusion.num_units,
-                method=c["method"],
-                num_inference_steps=c["steps"],
+                schedule=model.default_schedule(cfg),
+                sampler=config_sampler(cfg, c["method"], c["steps"]),
+                num_units=cfg.diffusion.num_units,
             )
             self.gflop = (
                 count_flops(

@@ -36,10 +36,24 @@ gain over the first schedule's model at 4 and 5 s (vehicle-clustered bootstrap, 
 tables). Scored rows are cached in ``<scratch-out>/<base>-clip<clip>.jsonl`` with the
 fingerprint of the run they scored; a row of a run retrained since is scored again.
 
-Adding a schedule or a sampler: register it in a Python file with
-:func:`cdstraj_jax.diffusion.register_beta_schedule` or
-:func:`cdstraj_jax.diffusion.register_sampler`, pass the file with ``--plugin`` and its name
-with ``--schedules`` / ``--samplers name:steps``, and rerun this command.
+Adding a schedule or a sampler: write a Python file that registers the schedule with
+:func:`cdstraj_jax.diffusion.register_beta_schedule` and defines the sampler as a module
+attribute: a class (or function) that ``NAME(steps=S, spacing=SP)`` makes a sampler value of,
+following the protocol of :mod:`cdstraj_jax.diffusion.samplers` (``stochastic``,
+``timesteps``, ``coefficients``, ``update``; ``diffusion.DDIM`` is one such class). Pass the
+file with ``--plugin``, the schedule's name with ``--schedules`` and the attribute's name with
+``--samplers NAME:steps[:spacing]``, and rerun this command. For example, with
+``--plugin my_samplers.py --samplers ddim_half:10`` and ``my_samplers.py``::
+
+    from cdstraj_jax import diffusion
+
+
+    def ddim_half(steps, spacing):  # DDIM half-way to DDPM's noise
+        return diffusion.DDIM(steps=steps, eta=0.5, spacing=spacing)
+
+(a sampler of one's own is a small frozen class, as ``AddT`` in
+``tests/test_diffusion_sampling.py``). A built-in name (``ddpm``, ``ddpm_beta``, ``ddim``:
+``diffusion.sampler_from_name``) samples with the scored run's ``diffusion.eta`` (DDIM).
 
 Caching. Each study's fine-tunes and scored rows live in ``<out>/schedules/<study>/``, where
 ``<study>`` names the base run and the fine-tuning settings (``sumo-s0-ft1-lr0.0003-clip5.0``),
@@ -183,23 +197,14 @@ def finetune(
     return workdir
 
 
-def score(
-    cfg, params, data: FullFutureSplit, method: str, steps: int, seed: int, spacing: str
-) -> dict:
-    """One sampler's metrics and wall time for a model's ``(cfg, params)``, visiting
-    ``steps`` of the schedule's steps with ``spacing`` (``diffusion.timestep_spacing``)."""
-    import dataclasses
-
+def score(cfg, params, data: FullFutureSplit, sampler, seed: int) -> dict:
+    """One sampler's metrics and wall time for a model's ``(cfg, params)``, under its own
+    schedule (``diffusion.schedule``) and ``diffusion.num_units`` units."""
     import jax
 
     from cdstraj_jax.evaluation.evaluate import evaluate_params
 
-    cfg = dataclasses.replace(
-        cfg, diffusion=dataclasses.replace(cfg.diffusion, timestep_spacing=spacing)
-    )
-    params = dataclasses.replace(params, config=cfg)  # the model samples with its own config
-
-    kw = dict(method=method, num_inference_steps=steps, batch_size=cfg.train.eval_batch_size)
+    kw = dict(sampler=sampler, batch_size=cfg.train.eval_batch_size)
     key = jax.random.key(seed)
     evaluate_params(params, data, cfg, "test", key, max_batches=1, **kw)  # compile
     t0 = time.perf_counter()
@@ -338,7 +343,8 @@ def main(argv=None):
         nargs="+",
         type=sampler_spec,
         help="name:steps[:spacing] entries, e.g. ddpm:100 ddim:5 ddim:10:leading (spacing: "
-        "diffusion.timestep_spacing, default trailing). Default: ddpm:100 and ddim:50/20/10/5; "
+        "which steps a strided sampler visits, default trailing; name: ddpm, ddpm_beta, ddim "
+        "or a --plugin file's sampler). Default: ddpm:100 and ddim:50/20/10/5; "
         "--protocol scratch adds ddim:50/20/10/5:leading",
     )
     p.add_argument("--finetune-epochs", type=int, default=1)
@@ -368,7 +374,13 @@ def main(argv=None):
         metavar="KEY=VALUE",
         help="--protocol scratch: a config override for every schedule's training",
     )
-    p.add_argument("--plugin", action="append", default=[], help="a .py file to import first")
+    p.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        help="a .py file to import first: its registered schedules and its samplers (module "
+        "attributes) join --schedules and --samplers",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument(
@@ -417,7 +429,15 @@ def load_rows(cache: Path) -> dict[tuple, dict]:
 
 
 def score_rows(
-    cache: Path, done: dict, sched: str, args, data: FullFutureSplit, load, tag: dict, head: str
+    cache: Path,
+    done: dict,
+    sched: str,
+    args,
+    data: FullFutureSplit,
+    load,
+    tag: dict,
+    head: str,
+    plugins: list | None = None,
 ) -> list[dict]:
     """Every ``args.samplers`` row of one schedule's model, scored once and cached.
 
@@ -429,6 +449,8 @@ def score_rows(
             missing.
         tag: further fields of every row (``run_fingerprint`` for the scratch protocol).
         head: the commit the new rows are scored at.
+        plugins: the ``--plugin`` modules (:func:`load_plugins`), where a sampler that is not
+            built in is defined.
     """
     run, rows = None, []
     for method, steps, spacing in args.samplers:
@@ -445,7 +467,8 @@ def score_rows(
             if run is None:
                 run = load()[:2]
             r |= {"commit": head, "machine": provenance.machine()}
-            r |= score(*run, data, method, steps, args.seed, spacing)
+            sampler = make_sampler(method, steps, spacing, plugins or [], run[0])
+            r |= score(*run, data, sampler, args.seed)
             with cache.open("a") as f:
                 f.write(json.dumps(r) + "\n")
             done[k] = r
@@ -454,16 +477,73 @@ def score_rows(
     return rows
 
 
-def load_plugins(files: list[str]) -> None:
-    """Imports each ``--plugin`` file (its ``register_*`` calls add schedules and samplers)."""
+def load_plugins(files: list[str], samplers=()) -> list:
+    """Imports each ``--plugin`` file (its ``register_beta_schedule`` calls add schedules; its
+    module attributes are the samplers ``--samplers`` may name beyond the built-in ones), and
+    checks that every ``samplers`` entry (``(name, steps, spacing)``) makes a sampler.
+
+    Returns:
+        The imported modules, for :func:`make_sampler`.
+
+    Raises:
+        InputError: a ``--samplers`` entry that names no sampler, or that its sampler refuses.
+    """
+    modules = []
     for i, f in enumerate(files):
         spec = importlib.util.spec_from_file_location(f"cdstraj_plugin_{i}", f)
-        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        modules.append(module)
+    for name, steps, spacing in samplers:  # before any training, not at the first score
+        make_sampler(name, steps, spacing, modules)
+    return modules
+
+
+SAMPLER_PROTOCOL = ("stochastic", "timesteps", "coefficients", "update")
+"""What a sampler value has (``cdstraj_jax.diffusion.samplers``)."""
+
+
+def make_sampler(name: str, steps: int, spacing: str, plugins: list, cfg=None):
+    """The sampler value of a ``--samplers`` entry ``name:steps:spacing``.
+
+    A built-in name (``diffusion.SAMPLER_NAMES``) is ``diffusion.sampler_from_name``'s, with
+    the scored run's ``diffusion.eta`` for DDIM (``cfg``; ``None``: η = 0); any other is the
+    attribute ``name`` of the last ``--plugin`` module that defines it, called as
+    ``name(steps=steps, spacing=spacing)``.
+
+    Raises:
+        InputError: no such sampler, or it refuses the entry (e.g. an unknown spacing).
+    """
+    from cdstraj_jax import diffusion
+    from cdstraj_jax.errors import InputError
+
+    where = f"--samplers {name}:{steps}:{spacing}"
+    if name in diffusion.SAMPLER_NAMES:
+        eta = cfg.diffusion.eta if cfg is not None and name == "ddim" else 0.0
+        try:
+            return diffusion.sampler_from_name(name, steps=steps, eta=eta, spacing=spacing)
+        except ValueError as e:
+            raise InputError(None, f"{where}: {e}") from None
+    found = [getattr(m, name) for m in plugins if hasattr(m, name)]
+    if not found:
+        raise InputError(
+            None,
+            f"{where}: not a built-in sampler ({', '.join(diffusion.SAMPLER_NAMES)}) nor an "
+            "attribute of a --plugin file",
+        )
+    try:
+        sampler = found[-1](steps=steps, spacing=spacing)
+    except (TypeError, ValueError) as e:
+        raise InputError(None, f"{where}: {e}") from None
+    missing = [a for a in SAMPLER_PROTOCOL if not hasattr(sampler, a)]
+    if missing:
+        raise InputError(None, f"{where}: not a sampler (it lacks {', '.join(missing)})")
+    return sampler
 
 
 def run(args, argv: list[str]) -> None:
     """The study of :func:`main`'s parsed ``args``: fine-tune, score (both cached), write."""
-    load_plugins(args.plugin)
+    plugins = load_plugins(args.plugin, args.samplers)
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.evaluation.evaluate import load_run
     from cdstraj_jax.experiments.plan import commit
@@ -482,7 +562,7 @@ def run(args, argv: list[str]) -> None:
             out, args.base, sched, args.finetune_epochs, args.finetune_lr, args.clip_x0
         )
         load = functools.partial(load_run, workdir, which="last")
-        rows += score_rows(cache, done, sched, args, data, load, {}, head)
+        rows += score_rows(cache, done, sched, args, data, load, {}, head, plugins)
     meta = {
         "windows": data.num,
         "base": args.base,
@@ -644,7 +724,7 @@ def run_scratch(args, argv: list[str]) -> None:
         InputError: a bad ``--base``, a run of another schedule, or schedules whose test
             windows differ.
     """
-    load_plugins(args.plugin)
+    plugins = load_plugins(args.plugin, args.samplers)
     from cdstraj_jax.data.dataset import SampleDataset
     from cdstraj_jax.errors import InputError
     from cdstraj_jax.evaluation.evaluate import load_run
@@ -668,7 +748,7 @@ def run_scratch(args, argv: list[str]) -> None:
         windows = data.num
         load = functools.partial(load_run, model["workdir"], which="best", data=samples)
         tag = {"run_fingerprint": model["fingerprint"]}
-        rows += score_rows(cache, done, sched, args, data, load, tag, head)
+        rows += score_rows(cache, done, sched, args, data, load, tag, head, plugins)
     meta = {
         "windows": windows,
         "base": args.base,

@@ -24,7 +24,8 @@ Same network: :func:`load_jax_params` copies the JAX parameters in (``nn.LSTM``'
 ``b_hh``, redundant with ``b_ih``, is a zero buffer, not a parameter, so the parameter counts
 are equal), and with the JAX model's own noise (:func:`jax_noise`) the outputs agree to float
 tolerance (:func:`compare`; ``python benchmarks/torch_cdstraj.py --check``;
-``tests/test_torch_peer.py``).
+``tests/test_torch_peer.py``). The JAX parameters carry only their architecture, so the
+functions that need the run's config (sizes, the schedule, the sampler) take it beside them.
 
 Install the CPU build with ``pip install torch==2.13.0``. Without torch it prints why and exits
 with status 0 (``--json``: a JSON line with ``"skipped"``).
@@ -97,7 +98,7 @@ def schedule_arrays(cfg) -> dict[str, np.ndarray]:
 
 def step_coeffs(cfg, method: str, num_inference_steps: int | None, eta: float = 0.0):
     """``[(t, a, b, c)]`` per reverse step, ``x_prev = a x_t + b ε̂ + c z``, trailing spacing
-    (``torch_denoise.step_coeffs``: the maths of ``ddpm_sampler`` / ``ddim_sampler``)."""
+    (``torch_denoise.step_coeffs``: the maths of ``diffusion.DDPM`` / ``diffusion.DDIM``)."""
     from torch_denoise import step_coeffs as coeffs
 
     s = schedule_arrays(cfg)
@@ -276,7 +277,7 @@ class Omega(nn.Module):
 
 
 def constant_velocity(pos, mask, fut_len: int, lookback: int):
-    """``models.cdstraj.constant_velocity``: ``pos [..., H, 2]``, ``mask [..., H]``."""
+    """``models.geometry.constant_velocity``: ``pos [..., H, 2]``, ``mask [..., H]``."""
     h = pos.shape[-2]
     idx = torch.arange(h, device=pos.device)
     last = torch.where(mask, idx, -1).amax(dim=-1)
@@ -304,7 +305,7 @@ def constant_velocity(pos, mask, fut_len: int, lookback: int):
 
 
 class TorchCDSTraj(nn.Module):
-    """The whole CDSTraj network (``cdstraj_jax.models.cdstraj.CDSTraj``, full model).
+    """The whole CDSTraj network (``cdstraj_jax.models.network.CDSTraj``, full model).
 
     Args:
         cfg: a ``cdstraj_jax.config.Config``.
@@ -350,7 +351,8 @@ class TorchCDSTraj(nn.Module):
     # -- pieces -----------------------------------------------------------------------------
 
     def prepare(self, hist, hist_mask, nbr_hist, nbr_hist_mask, nbr_id):
-        """``_inputs`` (masking, nearest-first compaction), eqs. 1–3, the context encoder.
+        """``network._inputs`` (masking, nearest-first compaction), eqs. 1–3, the context
+        encoder.
 
         Returns ``(u [B, D], ctx_sel [B, M, c], slot [B, C], nbr_valid [B, C], cv [B, C, F, 2],
         target_cv [B, F, 2])``.
@@ -743,16 +745,16 @@ def load_jax_params(model: TorchCDSTraj, flat: dict[str, np.ndarray]) -> None:
 
 
 def jax_noise(
-    params,
+    cfg,
     batch: dict,
     key,
     *,
     train: bool,
     num_units: int,
-    method: str,
-    num_inference_steps: int | None,
+    sampler,
 ) -> dict:
-    """The noise the JAX model draws for ``(params, batch, key)``, as torch tensors.
+    """The noise the JAX model of ``cfg`` draws for ``(batch, key)`` under ``sampler`` (a
+    ``diffusion`` sampler value), as torch tensors.
 
     The derivation of ``CDSTraj.diffuse`` and ``diffusion.sample``: ``key → (key_eps,
     key_units)``; one key per sample, folded with each diffused neighbour's id; each split into
@@ -762,17 +764,16 @@ def jax_noise(
     import jax
     import jax.numpy as jnp
 
-    from cdstraj_jax.diffusion import SAMPLERS, inference_timesteps
     from cdstraj_jax.models import cdstraj
+    from cdstraj_jax.models.network import Architecture, _inputs
 
-    cfg = params.config
+    arch = Architecture.of(cfg)
     dc, f = cfg.diffusion, cfg.data.fut_len
-    timesteps, prev = inference_timesteps(dc.num_steps, num_inference_steps, "trailing")
-    sampler = SAMPLERS[method](cdstraj.make_schedule(cfg), timesteps, prev, dc.eta)
+    timesteps, _ = sampler.timesteps(dc.num_steps)
 
     @jax.jit
     def all_draws(batch, key):
-        x = cdstraj._inputs(batch, cfg, train=False)
+        x = _inputs(batch, arch, train=False)
         m_sel = min(dc.max_neighbours, x["nbr_valid"].shape[1])
         ids = x["nbr_id"][:, :m_sel]
         b = ids.shape[0]
@@ -810,6 +811,7 @@ def jax_noise(
 
 
 def compare(
+    cfg,
     params,
     batch: dict,
     key,
@@ -820,7 +822,12 @@ def compare(
     grads: bool = True,
     jitter: float = 0.01,
 ) -> dict:
-    """Run the JAX model and its peer (the JAX weights copied in, the JAX noise) on ``batch``.
+    """Run the JAX model of ``(cfg, params)`` and its peer (the JAX weights copied in, the JAX
+    noise) on ``batch``.
+
+    Inference samples with ``method`` (``None``: ``diffusion.sampler``) over ``steps`` steps
+    (``None``: ``diffusion.sampler_steps``), the config's η and spacing, and ``num_units``
+    units (``None``: ``diffusion.num_units``); training with the config's own sampling.
 
     Returns the parameter counts and, per output (inference: the six modes' probabilities and
     Gaussians, the neighbours' predictions and spreads; training: the NLL-stage loss and, with
@@ -830,11 +837,11 @@ def compare(
     """
     import jax
     import jax.numpy as jnp
+    from train_step import config_sampler
 
     from cdstraj_jax.models import cdstraj
     from cdstraj_jax.training import loop
 
-    cfg = params.config
     dc = cfg.diffusion
     if jitter:
         # The initial biases are 0, and the target sits at its own frame's origin at t0, so
@@ -863,12 +870,10 @@ def compare(
         a, b = np.asarray(a, np.float64), b.detach().numpy().astype(np.float64)
         res[name] = {"max_abs": float(np.max(np.abs(a - b))), "max_ref": float(np.max(np.abs(a)))}
 
-    jo = cdstraj.predict(
-        params, batch, key, num_samples=k, method=method, num_inference_steps=steps
-    )
-    noise = jax_noise(
-        params, batch, key, train=False, num_units=k, method=method, num_inference_steps=steps
-    )
+    schedule = cdstraj.default_schedule(cfg)
+    sampler = config_sampler(cfg, method, steps)
+    jo = cdstraj.predict(params, batch, key, schedule=schedule, sampler=sampler, num_units=k)
+    noise = jax_noise(cfg, batch, key, train=False, num_units=k, sampler=sampler)
     with torch.inference_mode():
         to = model(tb, train=False, num_units=k, method=method, steps=steps, noise=noise)
     for name in ("mode_log_probs", "mu", "sigma", "rho", "nbr_pred", "nbr_spread"):
@@ -883,18 +888,19 @@ def compare(
     jb.update({kk: jnp.asarray(batch[kk]) for kk in cdstraj.LOSS_KEYS})
     jb.setdefault("sample_mask", jnp.ones(len(batch["hist"]), bool))
 
+    training = cdstraj.default_sampling(cfg, train=True)
+
     def objective(p):
-        return loss_fn(cdstraj.apply(p, jb, key=key, train=True), jb)[0]
+        return loss_fn(cdstraj.apply(p, jb, key=key, train=True, **training), jb)[0]
 
     jloss, jgrad = jax.jit(jax.value_and_grad(objective))(params)
     tnoise = jax_noise(
-        params,
+        cfg,
         batch,
         key,
         train=True,
-        num_units=dc.train_units,
-        method=dc.sampler,
-        num_inference_steps=dc.sampler_steps,
+        num_units=training["num_units"],
+        sampler=training["sampler"],
     )
     tout = model(tb, train=True, noise=tnoise)
     tloss = nll_stage_loss(cfg, tout, tb)
@@ -902,7 +908,7 @@ def compare(
     if grads:
         tloss.backward()
         shadow = TorchCDSTraj(cfg)
-        load_jax_params(shadow, jax_flat_params(type(params)(state=jgrad.state, config=cfg)))
+        load_jax_params(shadow, jax_flat_params(jgrad))
         worst = {"max_abs": 0.0, "max_ref": 0.0, "worst_param": None}
         for (name, p), (_, g) in zip(
             model.named_parameters(), shadow.named_parameters(), strict=True
@@ -1109,6 +1115,7 @@ def check(args) -> dict:
     out = {}
     for method, steps in ((cfg.diffusion.sampler, cfg.diffusion.sampler_steps), ("ddpm", None)):
         out[f"{method}{steps or cfg.diffusion.num_steps}"] = compare(
+            cfg,
             params,
             batch,
             jax.random.key(1),

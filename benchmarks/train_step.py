@@ -27,6 +27,7 @@ import time
 import jax
 import numpy as np
 
+from cdstraj_jax import diffusion
 from cdstraj_jax.config import Config, load_config, override
 from cdstraj_jax.data.bundled import bundled_tracks_path
 from cdstraj_jax.data.dataset import SampleDataset
@@ -41,6 +42,20 @@ def benchmark_config(path: str | None, sets: list[str], batch: int) -> Config:
     overrides ``sets`` and ``batch`` samples per training step."""
     cfg = load_config(path, sets) if path else override(Config(), sets)
     return override(cfg, {"train.batch_size": str(batch)})
+
+
+def config_sampler(cfg: Config, name: str, steps: int | None):
+    """The sampler ``name`` (``diffusion.SAMPLER_NAMES``) visiting ``steps`` steps (``None``:
+    every one) with the rest of ``cfg``'s sampling options: ``diffusion.eta`` for DDIM and
+    ``diffusion.timestep_spacing``. What a benchmark case such as ``predict-b32-ddim10`` runs
+    (``models.default_sampler(cfg)`` is the config's own sampler)."""
+    dc = cfg.diffusion
+    return diffusion.sampler_from_name(
+        name,
+        steps=steps,
+        eta=dc.eta if name == "ddim" else 0.0,
+        spacing=dc.timestep_spacing or "trailing",
+    )
 
 
 @contextlib.contextmanager
@@ -72,16 +87,17 @@ def time_ensemble(cfg: Config, batch: dict, members: int, key: jax.Array) -> dic
     """Seconds to predict ``batch`` with ``members`` models: with each of
     :data:`~cdstraj_jax.evaluation.ensemble.STRATEGIES` (vmapped together, mapped in sequence
     in one program), and one ``predict`` call per member. All of them draw each member's units
-    with the same keys, so they compute the same predictions.
+    with the same keys and the config's sampling, so they compute the same predictions.
     """
     params = [model.init(jax.random.key(100 + e), cfg) for e in range(members)]
     stacked = ens.stack(params, [f"init-{e}" for e in range(members)])
+    sampling = model.default_sampling(cfg)
     result = {"ensemble_members": members, "ensemble_default": ens.default_strategy()}
     for strategy in ens.STRATEGIES:
 
         def run(i, strategy=strategy):
             k = jax.random.fold_in(key, i)
-            return ens.predict_members(stacked, batch, k, strategy=strategy).mu
+            return ens.predict_members(stacked, batch, k, strategy=strategy, **sampling).mu
 
         t0 = time.perf_counter()
         jax.block_until_ready(run(0))
@@ -90,7 +106,9 @@ def time_ensemble(cfg: Config, batch: dict, members: int, key: jax.Array) -> dic
         result[f"ensemble_{strategy}_s"] = best
         result[f"ensemble_{strategy}_samples_per_s"] = len(batch["hist"]) / best
     result["ensemble_loop_s"] = _best_of(
-        lambda i: [model.predict(p, batch, jax.random.fold_in(key, i)).mu for p in params]
+        lambda i: [
+            model.predict(p, batch, jax.random.fold_in(key, i), **sampling).mu for p in params
+        ]
     )
     return result
 
@@ -123,12 +141,15 @@ def main():
         state, m = steps["nll"](state, batch, key)
     jax.block_until_ready(m)
     train_s = (time.perf_counter() - t0) / args.steps
+    sampling = model.default_sampling(cfg)  # the config's schedule, sampler and K units
     t0 = time.perf_counter()
-    out = model.predict(state.params, infer_batch, key)
+    out = model.predict(state.params, infer_batch, key, **sampling)
     jax.block_until_ready(out.mu)
     compile_infer = time.perf_counter() - t0
     infer_s = _best_of(
-        lambda i: model.predict(state.params, infer_batch, jax.random.fold_in(key, i)).mu
+        lambda i: (
+            model.predict(state.params, infer_batch, jax.random.fold_in(key, i), **sampling).mu
+        )
     )
     result = {
         "config": cfg.name,

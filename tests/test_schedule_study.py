@@ -48,3 +48,38 @@ def test_a_bad_sampler_entry_is_refused_at_parsing(spec, capsys):
         schedules.main(["--samplers", spec])
     err = capsys.readouterr().err
     assert e.value.code == 2 and f"argument --samplers: {spec}: " in err
+
+
+def test_a_plugin_file_defines_a_sampler_that_samplers_names(tmp_path):
+    from cdstraj_jax import diffusion
+    from cdstraj_jax.config import Config, override
+    from cdstraj_jax.errors import InputError
+
+    plugin = tmp_path / "my_samplers.py"
+    plugin.write_text(
+        "from cdstraj_jax import diffusion\n\n"
+        "def ddim_half(steps, spacing):\n"
+        "    return diffusion.DDIM(steps=steps, eta=0.5, spacing=spacing)\n\n"
+        "NOT_A_SAMPLER = dict\n"
+    )
+    entries = [("ddim_half", 10, "leading"), ("ddpm", 100, "trailing")]
+    modules = schedules.load_plugins([str(plugin)], entries)
+    s = schedules.make_sampler("ddim_half", 10, "leading", modules)
+    assert isinstance(s, diffusion.DDIM) and (s.steps, s.eta, s.spacing) == (10, 0.5, "leading")
+    # a built-in name samples with the scored run's eta (DDIM only)
+    cfg = override(Config(), ["diffusion.eta=0.3"])
+    s = schedules.make_sampler("ddim", 5, "trailing", modules, cfg)
+    assert (s.steps, s.eta, s.spacing) == (5, 0.3, "trailing")
+    s = schedules.make_sampler("ddpm_beta", 100, "trailing", modules, cfg)
+    assert s == diffusion.DDPM(steps=100, variance="beta")
+    for name, msg in (("nope", "not a built-in sampler"), ("NOT_A_SAMPLER", "not a sampler")):
+        with pytest.raises(InputError, match=msg):
+            schedules.load_plugins([str(plugin)], [(name, 10, "trailing")])
+
+
+def test_an_unknown_sampler_is_refused_before_any_training(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        schedules.main(["--out", str(tmp_path), "--samplers", "nope:3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--samplers nope:3:trailing: not a" in err[0]
+    assert not list(tmp_path.iterdir())

@@ -21,7 +21,7 @@ torch_cdstraj = load_script("torch_cdstraj")
 def test_same_network_same_outputs():
     params = cdstraj.init(jax.random.key(0), TINY)
     batch = synthetic_batch(5, h=TINY.data.hist_len, f=TINY.data.fut_len)
-    res = torch_cdstraj.compare(params, batch, jax.random.key(1), method="ddpm", steps=None)
+    res = torch_cdstraj.compare(TINY, params, batch, jax.random.key(1), method="ddpm", steps=None)
     assert res["params_torch"] == res["params_jax"] == cdstraj.param_count(params)
     assert res["nbr_pred_mask_equal"]
     for name in ("mode_log_probs", "mu", "sigma", "rho", "nbr_pred", "nbr_spread", "loss"):
