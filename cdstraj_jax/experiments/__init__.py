@@ -18,5 +18,8 @@ Modules, in the order a run goes through them:
 - :mod:`~cdstraj_jax.experiments.drift`: what the runs' configs differ in from today's.
 - :mod:`~cdstraj_jax.experiments.tables` and :mod:`~cdstraj_jax.experiments.render`: the
   Markdown tables, and their generated block in ``docs/results.md``.
+- :mod:`~cdstraj_jax.experiments.folds` and :mod:`~cdstraj_jax.experiments.pooled`: K-fold
+  cross-validation by scene (``--folds K``): the folds' windows and runs, then their per-window
+  errors pooled, with intervals, and its own block.
 - :mod:`~cdstraj_jax.experiments.cli`: the command line.
 """

@@ -65,6 +65,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cdstraj_jax.experiments.folds import run_folds
 from cdstraj_jax.experiments.plan import (
     ABLATION_LETTERS,
     DATASETS,
@@ -75,6 +76,7 @@ from cdstraj_jax.experiments.plan import (
     finetune_sets,
     invocation_meta,
 )
+from cdstraj_jax.experiments.pooled import render_folds
 from cdstraj_jax.experiments.render import markers, render, write_doc
 from cdstraj_jax.experiments.runs import run_dataset
 
@@ -142,6 +144,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="a training override for the SUMO fine-tunings only, so they share the cached "
         "pre-training (e.g. train.learning_rate=3e-4)",
     )
+    p.add_argument(
+        "--folds",
+        type=int,
+        metavar="K",
+        help="cross-validate by scene instead: the data set's scenes in K folds, each run "
+        "trained once per fold on the others (less an inner validation) and scored on it, "
+        "the folds pooled (their own block of --write, reproduce_ngsim_folds)",
+    )
+    p.add_argument(
+        "--fold-seed", type=int, default=0, help="seed of the scenes' deal into --folds folds"
+    )
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--render-only", action="store_true")
     p.add_argument(
@@ -158,6 +171,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     p = build_parser()
     args = p.parse_args(argv)
+    if args.folds is not None and args.folds < 2:
+        p.error(f"--folds {args.folds}: cross-validation needs two folds or more")
     try:
         markers(args.block)  # a bad name fails (exit status 2) before any training
         experiments(args)  # so does an --only name that selects nothing
@@ -179,9 +194,17 @@ def run(args, argv: list[str]) -> None:
     """Trains and scores what ``args`` plans (unless ``--render-only``), then writes the
     tables."""
     out = Path(args.out)
-    if not args.render_only:
-        meta = invocation_meta(args)
-        for name in args.dataset:
-            run_dataset(name, args, meta)
-    write_doc(Path(args.write), render(out, argv, args.block))
+    if args.folds:
+        if not args.render_only:
+            meta = invocation_meta(args)
+            for name in args.dataset:
+                run_folds(name, args, meta)
+        text = render_folds(out, argv, args.folds, args.fold_seed, args.block)
+    else:
+        if not args.render_only:
+            meta = invocation_meta(args)
+            for name in args.dataset:
+                run_dataset(name, args, meta)
+        text = render(out, argv, args.block)
+    write_doc(Path(args.write), text)
     print(f"wrote {args.write}")

@@ -75,6 +75,9 @@ def commit() -> str:
 def experiments(args) -> list[tuple[str, dict]]:
     """``(name, overrides)`` in the order they run (the most informative first).
 
+    With ``--folds`` the refit runs are not among them: a fold's runs are chosen on its inner
+    validation and scored on its held-out scenes, which a refit would train on.
+
     Raises:
         ValueError: an ``--only`` name that is not a run of these flags.
     """
@@ -88,7 +91,8 @@ def experiments(args) -> list[tuple[str, dict]]:
         out += [
             (f"sumo-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain"}) for s in args.sumo_seeds
         ]
-    if "refit" in args.studies:  # the same fine-tunings on train + val (config.refit)
+    folds = getattr(args, "folds", None)
+    if "refit" in args.studies and not folds:  # the same fine-tunings on train + val (refit)
         out += [
             (f"sumo-refit-s{s}", {"train.seed": s, "pretrain": "sumo-pretrain", "refit": True})
             for s in args.sumo_seeds
@@ -103,7 +107,7 @@ def experiments(args) -> list[tuple[str, dict]]:
                 f"--only {' '.join(unknown)}: not a run of this invocation (its runs: "
                 f"{' '.join(planned)}); add the seed to --seeds, "
                 "--ablation-seeds or --sumo-seeds, the letter to --ablations, the study to "
-                "--studies"
+                "--studies" + ("; --folds runs no refit and no ensemble" if folds else "")
             )
         out = [e for e in out if e[0] in args.only]
     return out
@@ -116,8 +120,10 @@ def ensembles(args, only: bool = True) -> list[tuple[str, list[str]]]:
 
     Args:
         only: keep only the ``--only`` names (when given).
+
+    With ``--folds`` there are none: the folds pool single runs.
     """
-    if "ensemble" not in args.studies:
+    if "ensemble" not in args.studies or getattr(args, "folds", None):
         return []
     seeds = {
         "F-s": args.seeds,
@@ -202,12 +208,29 @@ def plan(name: str, args) -> tuple:
         InputError: a run whose config is refused (named), or an unknown ``--finetune-set`` key.
     """
     from cdstraj_jax.config import load_config, override
-    from cdstraj_jax.errors import InputError
 
     base = load_config(str(REPO / DATASETS[name][0]), args.set)
+    override(base, finetune_sets(args))  # an unknown key or bad value fails before any work
+    return base, run_configs(base, args, Path(args.out) / name, name)
+
+
+def run_configs(base, args, out: Path, name: str) -> list[tuple]:
+    """``[(run name, overrides, config), ...]``: each run of :func:`experiments` on ``base``.
+
+    Args:
+        base: the config the runs override (the data set's; a fold's, with its scene split).
+        args: the invocation.
+        out: the data set's folder, where a fine-tuning's pre-training is
+            (``<out>/runs/<pretrain>``).
+        name: the data set, named in an error.
+
+    Raises:
+        InputError: a run whose config is refused (named).
+    """
+    from cdstraj_jax.config import override
+    from cdstraj_jax.errors import InputError
+
     fine = finetune_sets(args)
-    override(base, fine)  # an unknown key or bad value fails before any work
-    out = Path(args.out) / name
     runs = []
     for run_name, overrides in experiments(args):
         try:
@@ -218,7 +241,7 @@ def plan(name: str, args) -> tuple:
         if pre:
             cfg = override(cfg, [*fine, f"train.init_from={out / 'runs' / pre}"])
         runs.append((run_name, overrides, cfg))
-    return base, runs
+    return runs
 
 
 def check_plan(args) -> None:

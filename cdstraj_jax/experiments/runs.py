@@ -145,6 +145,66 @@ def score_ensemble(name: str, members: list[str], out: Path, samples: Path, meta
     )
 
 
+def score_baseline(baseline: str, out: Path, samples: Path, cfg, meta) -> None:
+    """Scores a baseline on the test split of ``samples``: its record ``<out>/<baseline>.json``
+    and per-window errors beside it (both cached).
+
+    Args:
+        baseline: ``cv`` or ``ca``.
+        out: the folder of the records.
+        samples: the sample directory.
+        cfg: the config it is scored under (its data section; the CV base's look-back).
+        meta: what the record carries.
+    """
+    from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.evaluation.evaluate import evaluate_baseline
+
+    path = out / f"{baseline}.json"
+    if not path.exists():
+        r = evaluate_baseline(baseline, SampleDataset(samples), cfg, "test")
+        path.write_text(json.dumps({"name": baseline, **meta, "test": {"best": r}}, default=str))
+        errors_path(path).unlink(missing_ok=True)  # a new record: its errors are stale
+    backfill_errors(baseline, samples, path)
+
+
+def pretrain(pre: str, out: Path, base, args, samples: Path, meta) -> None:
+    """Trains the SUMO pre-training ``pre`` that fine-tunings start from (cached): windows
+    the pre-training tracks, then trains :func:`~cdstraj_jax.experiments.plan.pretrain_config`
+    in ``<out>/runs/<pre>``, scored on the test split of ``samples`` for its record.
+
+    Args:
+        pre: its run name (``sumo-pretrain``).
+        out: the data set's folder.
+        base: the data set's config.
+        args: the invocation (``--pretrain-*``).
+        samples: the data set's sample directory.
+        meta: what the record carries.
+    """
+    from cdstraj_jax.config import to_dict
+    from cdstraj_jax.data.dataset import SampleDataset
+
+    pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
+    pre_cfg = pretrain_config(base, args)
+    if is_cached(out / f"{pre}.json", to_dict(pre_cfg)):
+        return
+    pre_ds = SampleDataset(pre_samples)
+    train_and_score(
+        pre,
+        pre_cfg,
+        out / "runs" / pre,
+        pre_samples,
+        out / f"{pre}.json",
+        {
+            **meta,
+            "config": to_dict(pre_cfg),
+            "data": args.pretrain_data or "bundled SUMO",
+            "data_t0_stride": pre_ds.data_config.t0_stride,
+            "data_train_windows": pre_ds.num_samples("train"),
+        },
+        test_samples=samples,
+    )
+
+
 def run_dataset(name: str, args, meta) -> None:
     """Everything the invocation ``args`` plans on data set ``name``: its data, the CV and CA
     baselines, each run (its pre-training first, where it has one) and the ensembles; cached.
@@ -153,24 +213,16 @@ def run_dataset(name: str, args, meta) -> None:
         meta: what every record carries (:func:`~cdstraj_jax.experiments.plan.invocation_meta`).
     """
     from cdstraj_jax.config import to_dict
-    from cdstraj_jax.data.dataset import SampleDataset
-    from cdstraj_jax.evaluation.evaluate import evaluate_baseline
 
     base, runs = plan(name, args)
     fine_sets = finetune_sets(args)
     out = Path(args.out) / name
     samples = prepare_data(name, out, base)
     for b in ("cv", "ca"):
-        path = out / f"{b}.json"
-        if not path.exists():
-            r = evaluate_baseline(b, SampleDataset(samples), base, "test")
-            path.write_text(json.dumps({"name": b, **meta, "test": {"best": r}}, default=str))
-            errors_path(path).unlink(missing_ok=True)  # a new record: its errors are stale
-        backfill_errors(b, samples, path)
+        score_baseline(b, out, samples, base, meta)
     for run_name, overrides, run_cfg in runs:
         result_path = out / f"{run_name}.json"
         pre = overrides.get("pretrain")
-        pre_dir = out / "runs" / pre if pre else None
         fine = fine_sets if pre else []
         if is_cached(result_path, to_dict(run_cfg)):
             workdir = out / "runs" / run_name
@@ -178,25 +230,7 @@ def run_dataset(name: str, args, meta) -> None:
                 backfill_errors(workdir, samples, result_path)
             continue
         if pre:
-            pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
-            pre_cfg = pretrain_config(base, args)
-            if not is_cached(out / f"{pre}.json", to_dict(pre_cfg)):
-                pre_ds = SampleDataset(pre_samples)
-                train_and_score(
-                    pre,
-                    pre_cfg,
-                    pre_dir,
-                    pre_samples,
-                    out / f"{pre}.json",
-                    {
-                        **meta,
-                        "config": to_dict(pre_cfg),
-                        "data": args.pretrain_data or "bundled SUMO",
-                        "data_t0_stride": pre_ds.data_config.t0_stride,
-                        "data_train_windows": pre_ds.num_samples("train"),
-                    },
-                    test_samples=samples,
-                )
+            pretrain(pre, out, base, args, samples, meta)
         rec_meta = {**meta, "overrides": overrides, "config": to_dict(run_cfg)}
         if fine:
             rec_meta["finetune_sets"] = fine
