@@ -170,13 +170,11 @@ class DiffusionConfig:
         timestep_spacing: which ``sampler_steps`` of the ``num_steps`` a strided sampler
             visits (:func:`cdstraj_jax.diffusion.inference_timesteps`): ``"trailing"`` (first
             step at ``Γ − 1``), ``"leading"`` (the DDIM paper's: first step at
-            ``(S − 1)⌊Γ/S⌋``) or ``"linspace"``; ``None`` is ``"trailing"``, so that records
-            from before this key still match.
+            ``(S − 1)⌊Γ/S⌋``) or ``"linspace"``.
         prediction: what the noise estimator outputs (``diffusion.PREDICTIONS``): ``"eps"``
             (the paper's ``ε_θ``), ``"x0"`` (the clean residual futures) or ``"v"`` (Salimans
             & Ho's ``v = √ᾱ ε − √(1 − ᾱ) x_0``); the loss regresses that target and the sampler
-            converts it to ``ε̂``. ``None`` is ``"eps"``, so that records from before this key
-            still match.
+            converts it to ``ε̂``.
     """
 
     schedule: str = "linear"
@@ -191,8 +189,8 @@ class DiffusionConfig:
     sampler_steps: int | None = 10
     eta: float = 0.0
     clip_x0: float | None = None
-    timestep_spacing: str | None = None
-    prediction: str | None = None
+    timestep_spacing: str = "trailing"
+    prediction: str = "eps"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,10 +225,9 @@ class TrainConfig:
         val_num_units: K diffusion units per neighbour during validation.
         best_metric: the validation metric (lower is better) that picks the best checkpoint.
         checkpoint_selection: how the best checkpoint (the one evaluated) is chosen: ``"val"``
-            (the lowest ``best_metric`` on the validation split; ``None`` means the same, so
-            records from before this key match) or ``"last"`` (the newest epoch's: no held-out
-            split picks it, as when the final model is trained on train + val,
-            :func:`refit`). Under ``"last"`` a validation split is optional (it is still
+            (the lowest ``best_metric`` on the validation split) or ``"last"`` (the newest
+            epoch's: no held-out split picks it, as when the final model is trained on train +
+            val, :func:`refit`). Under ``"last"`` a validation split is optional (it is still
             scored and logged if it has samples) and early stopping is refused.
         early_stopping_patience: stop after this many validations without a new best
             (None: never).
@@ -239,22 +236,20 @@ class TrainConfig:
             epochs) even when an earlier stage holds the best checkpoint; the best
             checkpoint is still the best over all validations.
         early_stopping_against: what a validation must beat to reset the patience count:
-            ``"best"`` (the best so far over all stages; ``None`` means the same, so records
-            from before this key match) or ``"stage_best"`` (the best so far in its own stage,
-            so an NLL stage that is still improving goes on training even while an MSE-stage
-            checkpoint holds the best; the best checkpoint is still the best over all
-            validations). A stage's first validation is always its best so far, so under
+            ``"best"`` (the best so far over all stages) or ``"stage_best"`` (the best so far
+            in its own stage, so an NLL stage that is still improving goes on training even
+            while an MSE-stage checkpoint holds the best; the best checkpoint is still the best
+            over all validations). A stage's first validation is always its best so far, so under
             ``"stage_best"`` the count restarts with every stage whatever
-            ``early_stopping_per_stage`` says. A checkpoint from before this key resumes with
-            no stage best, so its next validation restarts the count.
+            ``early_stopping_per_stage`` says. A checkpoint that holds no stage best resumes
+            without one, so its next validation restarts the count.
         tensorboard: also write TensorBoard event files.
         init_from: a training workdir whose best checkpoint's parameters start this run
             (fine-tuning, e.g. on NGSIM after SUMO pre-training); the optimizer and the step
             count start fresh. ``None``: parameters from ``seed``.
         init_from_checkpoint: which checkpoint of ``init_from`` starts this run: ``"best"``
-            (the one its validation picked; ``None`` means the same, so records from before
-            this key match) or ``"last"`` (its final parameters: a pre-training whose
-            validation picked an MSE-stage checkpoint still hands on a trained σ).
+            (the one its validation picked) or ``"last"`` (its final parameters: a pre-training
+            whose validation picked an MSE-stage checkpoint still hands on a trained σ).
         ema_decay: keep an exponential moving average of the parameters with this decay
             (warmed up as ``min(decay, (1 + step) / (10 + step))``, the DDPM code's rule) and
             validate, keep as best and evaluate the average instead of the raw parameters, as
@@ -264,7 +259,7 @@ class TrainConfig:
             dealt to (``SampleDataset.batches(num_readers=...)``): every step's global batch is the
             rows of reader 0, then reader 1, …, ``batch_size / data_readers`` each, and process
             ``p`` of a multi-process run reads reader ``p``'s only. ``None``: one per process
-            (``jax.process_count()``; 1 in a one-process run, the batches as before this key).
+            (``jax.process_count()``; 1 in a one-process run).
             A one-process run with ``data_readers=P`` visits the global batches of a
             ``P``-process run; a multi-process run takes only ``None`` or its process count.
     """
@@ -293,13 +288,13 @@ class TrainConfig:
     val_max_batches: int | None = None
     val_num_units: int = 4
     best_metric: str = "val_rmse_mean_m"
-    checkpoint_selection: str | None = None
+    checkpoint_selection: str = "val"
     early_stopping_patience: int | None = None
     early_stopping_per_stage: bool = True
-    early_stopping_against: str | None = None
+    early_stopping_against: str = "best"
     tensorboard: bool = True
     init_from: str | None = None
-    init_from_checkpoint: str | None = None
+    init_from_checkpoint: str = "best"
     ema_decay: float | None = None
     data_readers: int | None = None
 
@@ -376,13 +371,64 @@ def to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=list))
 
 
-def from_dict(d: dict, cls=None):
-    """Rebuilds a config dataclass from :func:`to_dict`'s output (lists become tuples).
+CONFIG_FORMAT = 2
+"""The format of a saved config record (:func:`to_record`), which :func:`migrate` reads back.
+
+* 1 (a record without ``"format"``): five keys were ``null`` where the code took their
+  default (:data:`FORMAT_1_NULLS`).
+* 2: every key holds its value.
+"""
+FORMAT_1_NULLS = {
+    ("diffusion", "timestep_spacing"): "trailing",
+    ("diffusion", "prediction"): "eps",
+    ("train", "checkpoint_selection"): "val",
+    ("train", "early_stopping_against"): "best",
+    ("train", "init_from_checkpoint"): "best",
+}
+"""What a ``null`` of these format-1 keys meant (the values of format 2, fixed here even if a
+default changes)."""
+
+
+def to_record(cfg: Config) -> dict:
+    """What a saved record holds of a config (a run's ``config.json``): :func:`to_dict` with
+    ``"format": CONFIG_FORMAT`` first. :func:`from_dict` reads it back."""
+    return {"format": CONFIG_FORMAT, **to_dict(cfg)}
+
+
+def migrate(record: dict) -> dict:
+    """A saved config record of any format as a :func:`to_dict` dict of today's (without its
+    ``"format"``): format 1's ``null`` keys get the value they meant.
 
     Raises:
-        InputError: a key that the dataclass does not have.
+        InputError: the record's format is not an integer, or newer than this code's.
+    """
+    d = {k: v for k, v in record.items() if k != "format"}
+    version = record.get("format", 1)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise InputError(None, f"config record: format {version!r} is not a version number")
+    if version > CONFIG_FORMAT:
+        raise InputError(
+            None,
+            f"config record: format {version} is newer than this cdstraj-jax's "
+            f"({CONFIG_FORMAT}); upgrade it to read this run",
+        )
+    if version < 2:
+        for (section, key), value in FORMAT_1_NULLS.items():
+            if isinstance(d.get(section), dict) and d[section].get(key, value) is None:
+                d[section] = {**d[section], key: value}
+    return d
+
+
+def from_dict(d: dict, cls=None):
+    """Rebuilds a config dataclass from :func:`to_dict`'s output (lists become tuples); a
+    whole :class:`Config` from a saved record of any format too (:func:`migrate`).
+
+    Raises:
+        InputError: a key that the dataclass does not have, or a record of an unknown format.
     """
     cls = Config if cls is None else cls
+    if cls is Config:
+        d = migrate(d)
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - fields)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from cdstraj_jax import diffusion
 from cdstraj_jax.errors import InputError
 
 
@@ -34,6 +35,26 @@ def optional(rule):
 
 def fraction(v, cfg=None) -> bool:
     return _finite(v) and 0 <= v <= 1
+
+
+def one_of(choices: tuple[str, ...]):
+    return lambda v, cfg=None: isinstance(v, str) and v in choices
+
+
+LR_SCHEDULES = ("cosine", "constant")
+"""The ``train.lr_schedule`` values: warmup and cosine decay, or a constant rate."""
+CHECKPOINT_SELECTIONS = ("val", "last")
+"""The ``train.checkpoint_selection`` values: the best validation, or the newest epoch."""
+EARLY_STOPPING_AGAINST = ("best", "stage_best")
+"""The ``train.early_stopping_against`` values: what a validation must beat to reset the
+patience count (the best so far over all stages, or the best so far in its own stage)."""
+CHECKPOINT_KINDS = ("best", "last")
+"""The ``train.init_from_checkpoint`` values (the checkpoints a run keeps): the best on
+validation, or the latest."""
+
+
+def _choice(key: str, choices: tuple[str, ...]) -> tuple:
+    return (key, one_of(choices), f"one of {', '.join(choices)}")
 
 
 RULES = [
@@ -91,9 +112,12 @@ RULES = [
     ),
     ("diffusion.eta", non_negative, ">= 0"),
     ("diffusion.clip_x0", optional(positive), "null or > 0"),
+    _choice("diffusion.timestep_spacing", diffusion.TIMESTEP_SPACINGS),
+    _choice("diffusion.prediction", diffusion.PREDICTIONS),
     ("train.batch_size", at_least(1), "an integer >= 1"),
     ("train.eval_batch_size", at_least(1), "an integer >= 1"),
     ("train.learning_rate", positive, "a finite number > 0"),
+    _choice("train.lr_schedule", LR_SCHEDULES),
     ("train.warmup_steps", at_least(0), "an integer >= 0"),
     ("train.final_lr_fraction", fraction, "in [0, 1]"),
     ("train.weight_decay", non_negative, "a finite number >= 0"),
@@ -115,7 +139,10 @@ RULES = [
     ("train.eval_every_epochs", at_least(1), "an integer >= 1"),
     ("train.val_max_batches", optional(at_least(1)), "null or an integer >= 1"),
     ("train.val_num_units", at_least(1), "an integer >= 1"),
+    _choice("train.checkpoint_selection", CHECKPOINT_SELECTIONS),
     ("train.early_stopping_patience", optional(at_least(1)), "null or an integer >= 1"),
+    _choice("train.early_stopping_against", EARLY_STOPPING_AGAINST),
+    _choice("train.init_from_checkpoint", CHECKPOINT_KINDS),
     ("train.ema_decay", optional(lambda v, c: positive(v) and v < 1), "null or in (0, 1)"),
     ("train.data_readers", optional(at_least(1)), "null or an integer >= 1"),
 ]

@@ -12,6 +12,7 @@ import json
 import os
 from pathlib import Path
 
+from cdstraj_jax.config import migrate
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation.metrics import HORIZONS_S
 
@@ -55,7 +56,7 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
     path = workdir / METRICS
     if not path.is_file():
         raise InputError(workdir, f"not a training run (no {METRICS})")
-    cfg = json.loads((workdir / "config.json").read_text())
+    cfg = migrate(json.loads((workdir / "config.json").read_text()))
     train = cfg.get("train", {})
     metric = train.get("best_metric", "val_rmse_mean_m")
     epochs = []
@@ -79,7 +80,7 @@ def summarize_run(workdir: str | os.PathLike) -> dict:
         }
         for r in epochs
     ]
-    selection = train.get("checkpoint_selection") or "val"
+    selection = train.get("checkpoint_selection", "val")
     i = best_epoch(epochs, metric, selection)
     best = None if i is None else rows[i]
     planned = int(train.get("mse_epochs", 0)) + int(train.get("nll_epochs", 0))
