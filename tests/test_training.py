@@ -275,7 +275,9 @@ def test_init_from_starts_from_another_runs_parameters(tmp_path, samples):
     assert not (tmp_path / "new").exists()
 
 
-def scripted_validation(monkeypatch, *, per_stage: bool, values=(1.0, 2.0, 3.0, 4.0), against=None):
+def scripted_validation(
+    monkeypatch, *, per_stage: bool, values=(1.0, 2.0, 3.0, 4.0), against="best"
+):
     """2 MSE + ``len(values) − 2`` NLL epochs, patience 2, and a scripted validation (by
     default one that only gets worse after the first epoch: 1, 2, 3, 4 m); each call to the
     returned ``restart`` replays it from the start."""
@@ -372,8 +374,9 @@ def test_early_stopping_against_the_stage_best(tmp_path, samples, monkeypatch):
     meta = ck.read_meta(5 * per_epoch)
     ck.close()
     assert (meta["epoch"], meta["batch"], meta["stale"], meta["stage_best"]) == (5, 0, 1, 2.5)
-    bad = override(cfg, ["train.early_stopping_against=stage"])
-    with pytest.raises(InputError, match="train.early_stopping_against.*'stage'"):
+    # A config built in Python is checked by train(), before any workdir is made.
+    bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, early_stopping_against="s"))
+    with pytest.raises(InputError, match="train.early_stopping_against.*'s'"):
         loop.train(bad, tmp_path / "bad", samples, progress=False)
     assert not (tmp_path / "bad").exists()
 
@@ -399,8 +402,8 @@ def test_init_from_checkpoint_picks_the_best_or_the_last(tmp_path, samples, monk
     assert max(jax.tree.leaves(gap)) > 1e-4  # so the two cases above test different things
     # A misspelt value is refused before any workdir is made, init_from or not.
     for init_from in (str(pre), None):
-        bad = override(cfg, ["train.init_from_checkpoint=latest"])
-        bad = dataclasses.replace(bad, train=dataclasses.replace(bad.train, init_from=init_from))
+        tc = dataclasses.replace(cfg.train, init_from_checkpoint="latest", init_from=init_from)
+        bad = dataclasses.replace(cfg, train=tc)
         with pytest.raises(InputError, match="train.init_from_checkpoint.*'latest'"):
             loop.train(bad, tmp_path / "bad", samples, progress=False)
         assert not (tmp_path / "bad").exists()
@@ -434,7 +437,12 @@ def test_refit_trains_without_validation_and_keeps_the_last_checkpoint(tmp_path)
     for bad, match in [
         (override(cfg, ["train.checkpoint_selection=val"]), "split 'val' has no samples"),
         (override(cfg, ["train.early_stopping_patience=2"]), "early_stopping_patience: value 2"),
-        (override(cfg, ["train.checkpoint_selection=newest"]), "'newest'"),
+        (
+            dataclasses.replace(
+                cfg, train=dataclasses.replace(cfg.train, checkpoint_selection="newest")
+            ),
+            "'newest'",
+        ),
         # a config of another explicit split than the windows' (here: the ordinary split)
         (dataclasses.replace(CFG, data=ordinary), "data_config.split_scenes"),
     ]:
