@@ -1113,8 +1113,9 @@ def check(args) -> dict:
         with bundled_samples(cfg) as ds:
             batch = next(ds.batches("train", args.batch, seed=0))
     out = {}
-    for method, steps in ((cfg.diffusion.sampler, cfg.diffusion.sampler_steps), ("ddpm", None)):
-        out[f"{method}{steps or cfg.diffusion.num_steps}"] = compare(
+    dc = cfg.diffusion
+    for method, steps in ((dc.sampler, dc.sampler_steps), ("ddpm", dc.num_steps)):
+        out[f"{method}{steps}"] = compare(
             cfg,
             params,
             batch,
