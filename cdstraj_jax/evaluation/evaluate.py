@@ -32,6 +32,7 @@ from cdstraj_jax.evaluation.baselines import BASELINES, baseline_predict
 from cdstraj_jax.evaluation.metrics import MetricAccumulator
 from cdstraj_jax.models import cdstraj as model
 from cdstraj_jax.training.losses import bivariate_nll
+from cdstraj_jax.training.runs import load_run as load_run  # a run is loaded there
 
 
 @jax.jit
@@ -303,58 +304,6 @@ def flatten(result: dict) -> dict:
         if result.get(k) is not None:
             out[k] = result[k]
     return out
-
-
-def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDataset | None = None):
-    """``(cfg, params, step)`` of a training run's best (or last) checkpoint; ``params`` are
-    its moving average where the run kept one (``train.ema_decay``).
-
-    Args:
-        data: the samples the run will be scored on; they are checked against the run's
-            data config before any checkpoint is read.
-    """
-    from cdstraj_jax.training.checkpoint import Checkpointer
-
-    workdir = Path(workdir)
-    cfg_path = workdir / "config.json"
-    if not cfg_path.exists():
-        runs = (
-            sorted(p.parent for p in workdir.glob("*/config.json"))[:3] if workdir.is_dir() else []
-        )
-        hint = f"; its run is {runs[0]}" if len(runs) == 1 else ""
-        if len(runs) > 1:
-            hint = f"; it holds runs: {', '.join(map(str, runs))}"
-        if (workdir / "results.json").exists() and (workdir / "train").is_dir():
-            hint = f" but a demo directory{hint}"
-        raise InputError(workdir, f"not a training workdir (no config.json){hint}")
-    try:
-        cfg = from_dict(json.loads(cfg_path.read_text()))
-    except (json.JSONDecodeError, TypeError, ValueError) as e:
-        raise InputError(cfg_path, f"not a readable run config ({e})") from None
-    if data is not None:
-        data.check_compatible(cfg.data)
-    from cdstraj_jax.training.loop import has_checkpoint, init_state, make_optimizer
-
-    if not has_checkpoint(workdir):  # before the checkpointer, which would make its folders
-        raise InputError(workdir, "holds no checkpoint yet (train it, or --resume it, first)")
-    ck = Checkpointer(workdir)
-    try:
-        if which == "best" and ck.best.best_step() is None:
-            which = "last"
-        state_target = init_state(cfg, make_optimizer(cfg, 1))
-        try:
-            state, meta = ck.restore(state_target, which=which)
-        except InputError:
-            raise
-        except Exception as e:  # orbax's own error for a corrupt or truncated checkpoint
-            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
-            raise InputError(
-                workdir / "checkpoints" / which,
-                f"checkpoint is unreadable ({type(e).__name__}: {first})",
-            ) from None
-        return cfg, state.eval_params, int(meta["step"])
-    finally:
-        ck.close()
 
 
 def load_predictor(
