@@ -13,7 +13,8 @@ from tests.conftest import tiny_tracks
 from tests.helpers import CFG
 
 # The tiny training config with its NLL stage only, no checkpoint but each epoch's end, no
-# TensorBoard: three folds' trainings in well under a minute on 2 cores (the first compiles).
+# TensorBoard: a third of the time of CFG's trainings. The folds train on three scenes each,
+# so their steps are alike and only the first fold compiles.
 FOLD_CFG = override(
     CFG, ["train.mse_epochs=0", "train.checkpoint_every_steps=1000", "train.tensorboard=false"]
 )
@@ -57,6 +58,7 @@ def test_folds_refuse_a_refit_or_an_ensemble_and_a_single_fold(tmp_path, capsys)
     assert not (tmp_path / "o").exists() and not (tmp_path / "r.md").exists()
 
 
+@pytest.mark.slow  # three tiny trainings: ~80 s on 2 busy cores, the first one compiling
 def test_cross_validation_scores_every_window_once_and_pools_the_folds(tmp_path):
     from cdstraj_jax.data.dataset import SampleDataset, write_samples
     from cdstraj_jax.data.schema import write_tracks
