@@ -414,7 +414,7 @@ def test_clip_x0_bounds_the_units(tiny_params, batch):
 
 def test_timestep_spacing_reaches_the_sampler(tiny_params, batch):
     """The sampler's spacing picks the steps a strided DDIM visits (TINY: 2 of 10; trailing 9,
-    4; leading 5, 0; linspace 9, 0): a config's ``None`` is trailing, and each spacing gives
+    4; leading 5, 0; linspace 9, 0): the config's default is trailing, and each spacing gives
     other units from one trained model; an unknown one is refused with its config key."""
     steps = TINY.diffusion.sampler_steps
     key = jax.random.key(0)
@@ -423,7 +423,7 @@ def test_timestep_spacing_reaches_the_sampler(tiny_params, batch):
         for sp in TIMESTEP_SPACINGS
     }
     default = models.default_sampler(TINY)
-    assert TINY.diffusion.timestep_spacing is None and default.spacing == "trailing"
+    assert TINY.diffusion.timestep_spacing == "trailing" == default.spacing
     chex.assert_trees_all_equal(
         run(tiny_params, batch, key, sampler=default).nbr_units, units["trailing"]
     )

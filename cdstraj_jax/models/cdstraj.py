@@ -108,7 +108,7 @@ def default_sampler(config: Config):
             dc.sampler,
             steps=dc.sampler_steps,
             eta=dc.eta if dc.sampler == "ddim" else 0.0,
-            spacing=dc.timestep_spacing or "trailing",
+            spacing=dc.timestep_spacing,
         )
         sampler.timesteps(dc.num_steps)
     except ValueError as e:

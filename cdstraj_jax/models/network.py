@@ -67,7 +67,7 @@ class Architecture:
             num_steps=dc.num_steps,
             diffused_neighbours=dc.max_neighbours,
             scale_m=dc.scale_m,
-            prediction=dc.prediction or "eps",
+            prediction=dc.prediction,
             clip_x0=dc.clip_x0,
         )
 
