@@ -650,7 +650,7 @@ def test_render_names_a_simulated_pretraining_table():
 
 
 def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys):
-    from cdstraj_jax.config import Config, override, to_dict
+    from cdstraj_jax.config import Config, override, to_dict, to_record
 
     cfg = to_dict(Config())
     path = tmp_path / "F-s0.json"
@@ -664,6 +664,14 @@ def test_a_cached_run_of_another_config_is_refused_not_reported(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert str(path) in err and "'model.cv_lookback_frames': 3 there, 1 now" in err
     assert "\n" not in err
+    # A record of the first config format (a null where the code took the default) is the
+    # same config; one of today's format holds its "format".
+    old = json.loads(json.dumps(cfg))
+    old["train"]["init_from_checkpoint"] = old["diffusion"]["prediction"] = None
+    path.write_text(json.dumps({"name": "F-s0", "config": old}))
+    assert runs.is_cached(path, cfg)
+    path.write_text(json.dumps({"name": "F-s0", "config": to_record(Config())}))
+    assert runs.is_cached(path, cfg)
 
 
 @pytest.mark.parametrize(

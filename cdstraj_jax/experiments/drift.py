@@ -37,7 +37,8 @@ def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]],
     run's own overrides (ablation letter, ``train.*``; for ``sumo-pretrain`` its epochs and no
     early stopping), so the result is what to ``--set`` to retrain the runs as they were: e.g.
     a block rendered after the config file moved on. Records whose config lacks a whole section
-    (written by hand or by tests) are skipped.
+    (written by hand or by tests) are skipped; a record of an older config format is read as
+    migrated (:func:`~cdstraj_jax.config.migrate`).
 
     Args:
         name: the data set (:data:`~cdstraj_jax.experiments.plan.DATASETS`).
@@ -47,7 +48,7 @@ def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]],
         ``({"dotted.key": {recorded value as JSON: [run, ...]}}, [every run compared])``; the
         value is :data:`MISSING` for a record without the key (it predates it).
     """
-    from cdstraj_jax.config import config_diff, load_config, to_dict
+    from cdstraj_jax.config import config_diff, load_config, migrate, to_dict
 
     base = load_config(str(REPO / DATASETS[name][0]))
     sections = set(to_dict(base))
@@ -57,6 +58,7 @@ def config_drift(name: str, res: dict) -> tuple[dict[str, dict[str, list[str]]],
         got = rec.get("config")
         if not isinstance(got, dict) or not sections <= set(got):
             continue
+        got = migrate(got)  # an older record's keys hold what they meant
         compared.append(run)
         if run == "sumo-pretrain":
             want, skip = base, PER_RUN_KEYS | PRETRAIN_KEYS

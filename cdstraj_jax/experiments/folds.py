@@ -201,7 +201,7 @@ def cross_validate(
     Returns:
         ``{run name: pooled record}`` (:func:`~cdstraj_jax.experiments.pooled.pool_run`).
     """
-    from cdstraj_jax.config import to_dict
+    from cdstraj_jax.config import to_dict, to_record
     from cdstraj_jax.experiments import runs as execute
     from cdstraj_jax.experiments.pooled import pool_run
     from cdstraj_jax.experiments.scores import backfill_errors
@@ -220,7 +220,7 @@ def cross_validate(
                 if (workdir / "checkpoints").exists():
                     backfill_errors(workdir, fold_samples, result)
                 continue
-            rec_meta = {**meta, "fold": k, "overrides": overrides, "config": to_dict(cfg)}
+            rec_meta = {**meta, "fold": k, "overrides": overrides, "config": to_record(cfg)}
             execute.train_and_score(
                 f"{run_name}-fold{k}", cfg, workdir, fold_samples, result, rec_meta
             )

@@ -175,14 +175,15 @@ def pretrain_config(base, args):
     """The SUMO pre-training's config, shared by every ``--sumo-seeds`` fine-tuning: ``base``
     with ``--pretrain-epochs``, no early stopping, and ``--pretrain-seed``. It starts from its
     seed, so ``train.init_from_checkpoint`` (which of its checkpoints the fine-tunings take,
-    a ``--set`` for them) is reset: it must not make the cached pre-training another config.
+    a ``--set`` for them) is reset to its default: it must not make the cached pre-training
+    another config.
 
     It must not depend on which fine-tuning asks for it: derived from each fine-tuning's own
     config (as before), it took that run's seed, so the second seed found the first one's
     cached pre-training "of another config" and stopped. Until ``--pretrain-seed`` it took the
     first ``--sumo-seeds`` value, so the order of the seeds on the command line changed it.
     """
-    from cdstraj_jax.config import override
+    from cdstraj_jax.config import TrainConfig, override
 
     mse_e, nll_e = args.pretrain_epochs
     cfg = override(
@@ -192,7 +193,7 @@ def pretrain_config(base, args):
             "train.early_stopping_patience=null",
             f"train.mse_epochs={mse_e}",
             f"train.nll_epochs={nll_e}",
-            "train.init_from_checkpoint=null",
+            f"train.init_from_checkpoint={TrainConfig().init_from_checkpoint}",
         ],
     )
     return dataclasses.replace(cfg, name=f"{base.name}-sumo-pretrain")

@@ -25,12 +25,19 @@ from cdstraj_jax.experiments.tables import fmt_row
 
 def is_cached(path: Path, config: dict) -> bool:
     """Whether ``path`` holds a finished run of ``config``; exits (status 2) if it holds a run
-    of another config, which would otherwise be reported as this command's result."""
-    from cdstraj_jax.config import config_diff
+    of another config, which would otherwise be reported as this command's result.
+
+    Args:
+        path: the run's record.
+        config: the config it should have (:func:`~cdstraj_jax.config.to_dict`); the
+            record's is read as migrated (:func:`~cdstraj_jax.config.migrate`), so a record of
+            an older format holds the values its keys meant.
+    """
+    from cdstraj_jax.config import config_diff, migrate
 
     if not path.exists():
         return False
-    diff = config_diff(json.loads(path.read_text()).get("config", {}), config)
+    diff = config_diff(migrate(json.loads(path.read_text()).get("config", {})), config)
     if diff:
         key, (was, now) = next(iter(diff.items()))
         print(
@@ -180,7 +187,7 @@ def pretrain(pre: str, out: Path, base, args, samples: Path, meta) -> None:
         samples: the data set's sample directory.
         meta: what the record carries.
     """
-    from cdstraj_jax.config import to_dict
+    from cdstraj_jax.config import to_dict, to_record
     from cdstraj_jax.data.dataset import SampleDataset
 
     pre_samples = prepare_sumo(out, base, args.pretrain_data, args.pretrain_t0_stride)
@@ -196,7 +203,7 @@ def pretrain(pre: str, out: Path, base, args, samples: Path, meta) -> None:
         out / f"{pre}.json",
         {
             **meta,
-            "config": to_dict(pre_cfg),
+            "config": to_record(pre_cfg),
             "data": args.pretrain_data or "bundled SUMO",
             "data_t0_stride": pre_ds.data_config.t0_stride,
             "data_train_windows": pre_ds.num_samples("train"),
@@ -212,7 +219,7 @@ def run_dataset(name: str, args, meta) -> None:
     Args:
         meta: what every record carries (:func:`~cdstraj_jax.experiments.plan.invocation_meta`).
     """
-    from cdstraj_jax.config import to_dict
+    from cdstraj_jax.config import to_dict, to_record
 
     base, runs = plan(name, args)
     fine_sets = finetune_sets(args)
@@ -231,7 +238,7 @@ def run_dataset(name: str, args, meta) -> None:
             continue
         if pre:
             pretrain(pre, out, base, args, samples, meta)
-        rec_meta = {**meta, "overrides": overrides, "config": to_dict(run_cfg)}
+        rec_meta = {**meta, "overrides": overrides, "config": to_record(run_cfg)}
         if fine:
             rec_meta["finetune_sets"] = fine
         # A refit run trains on its own windows and is scored on the test split of the same
