@@ -86,7 +86,8 @@ def cmd_inspect(args):
 
 
 def cmd_simulate(args):
-    from cdstraj_jax.data.simulate import load_sim_config, simulate_tracks
+    from cdstraj_jax.data.sim_scenario import load_sim_config
+    from cdstraj_jax.data.simulate import simulate_tracks
 
     sim = load_sim_config(args.config, args.set or [], seed=args.seed, duration_s=args.duration)
     seeds = tuple(args.seeds) if args.seeds else None

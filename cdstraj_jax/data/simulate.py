@@ -1,25 +1,12 @@
-"""A SUMO highway scenario: merge, diverge, cars and trucks, continuous lane changes.
+"""Running the SUMO highway scenario and reading what it wrote (``cdstraj simulate``).
 
-:func:`simulate` writes a plain-XML network (nodes, edges, connections), builds it with
-``netconvert``, writes the demand (vehicle types and Poisson flows), runs ``sumo`` with the
-sublane lane-change model and returns the path of the floating car data (FCD) it wrote.
-:func:`read_simulation` turns that FCD into the canonical track table with
+:func:`simulate` writes the plain-XML network and demand of a :class:`SimConfig`
+(:mod:`cdstraj_jax.data.sim_network`), builds the network with ``netconvert``, runs ``sumo``
+with the sublane lane-change model and returns the path of the floating car data (FCD) it
+wrote. :func:`read_simulation` turns that FCD into the canonical track table with
 :mod:`cdstraj_jax.data.formats.sumo`; :func:`simulate_tracks` does both and writes the table
-(``cdstraj simulate``).
-
-The scenario (all sizes are fields of :class:`SimConfig`; defaults in metres)::
-
-    0          600        850                    1350       1550          2000
-    |--- up ---|== acc ===|-------- mid ---------|== dec ===|---- down ----|
-      3 lanes    3 + accel.     3 lanes            3 + decel.    3 lanes
-        onramp_/  (lane drop at 850: merge left)              \\_offramp
-
-The carriageway runs along +x; its left border is ``y = 0`` and the lanes lie below it (SUMO's
-right-hand traffic, lane index 0 = rightmost). The on-ramp curves in from ``ramp_offset_m``
-below the road and joins the acceleration lane tangentially; the off-ramp leaves the
-deceleration lane the same way. The ramp lanes carry a lane ``<param key="cdstraj.lane">`` so
-the reader numbers them as the acceleration/deceleration lane they join (``lanes + 1``), not as
-a one-lane road of their own.
+(``cdstraj simulate``). The scenario itself (the road, the vehicle types, the flows) is
+:mod:`cdstraj_jax.data.sim_scenario`; its names are importable from here too.
 
 SUMO is the optional ``sim`` extra (``pip install 'cdstraj-jax[sim]'``, the ``eclipse-sumo``
 wheel). Nothing here is imported by the rest of the package, so everything else works without
@@ -37,11 +24,34 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
+from cdstraj_jax.data.sim_network import network_xml, routes_xml
+from cdstraj_jax.data.sim_scenario import (
+    CAR_TYPES,
+    TRUCK_TYPES,
+    SimConfig,
+    VehicleTypeSpec,
+    load_sim_config,
+)
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.io import atomic_dir
+
+__all__ = [
+    "CAR_TYPES",
+    "TRUCK_TYPES",
+    "SimConfig",
+    "SumoNotFoundError",
+    "VehicleTypeSpec",
+    "find_sumo",
+    "load_sim_config",
+    "network_xml",
+    "read_simulation",
+    "routes_xml",
+    "simulate",
+    "simulate_tracks",
+    "sumo_version",
+]
 
 _INSTALL_HINT = (
     "install the 'sim' extra (pip install 'cdstraj-jax[sim]', which brings the eclipse-sumo "
@@ -57,201 +67,6 @@ class SumoNotFoundError(InputError):
 
     def __init__(self, message: str):
         super().__init__(None, message)
-
-
-@dataclasses.dataclass(frozen=True)
-class VehicleTypeSpec:
-    """One SUMO ``<vType>`` of the demand mix.
-
-    Attributes:
-        id: the vType id (what the FCD's ``type`` attribute shows).
-        vclass: SUMO vehicle class (``passenger``, ``truck``, ``trailer``, ...); the track
-            table's ``agent_type`` is derived from it.
-        share: fraction of all vehicles of this type within its group (cars or trucks); the
-            group shares come from :attr:`SimConfig.truck_share`.
-        length_m: length, metres.
-        width_m: width, metres.
-        max_speed_m_s: maximum speed, metres per second.
-        accel_m_s2: IDM maximum acceleration, m/s^2.
-        decel_m_s2: IDM comfortable deceleration, m/s^2.
-        tau_s: desired time headway, seconds.
-        min_gap_m: standstill gap, metres.
-        speed_factor: mean desired speed relative to the speed limit.
-        speed_dev: standard deviation of the speed factor (SUMO's ``speedDev``; SUMO draws
-            a normal distribution truncated to [0.2, 2] around ``speed_factor``).
-    """
-
-    id: str
-    vclass: str
-    share: float
-    length_m: float
-    width_m: float
-    max_speed_m_s: float
-    accel_m_s2: float
-    decel_m_s2: float
-    tau_s: float
-    min_gap_m: float
-    speed_factor: float
-    speed_dev: float
-
-
-CAR_TYPES = (
-    VehicleTypeSpec(
-        "car_compact", "passenger", 0.35, 4.10, 1.75, 50.0, 2.0, 3.0, 1.0, 2.0, 1.0, 0.10
-    ),
-    VehicleTypeSpec(
-        "car_sedan", "passenger", 0.45, 4.70, 1.83, 55.0, 2.2, 3.0, 1.0, 2.0, 1.05, 0.10
-    ),
-    VehicleTypeSpec("car_suv", "passenger", 0.20, 5.10, 2.00, 50.0, 1.8, 3.0, 1.2, 2.0, 1.0, 0.08),
-)
-TRUCK_TYPES = (
-    VehicleTypeSpec("truck_rigid", "truck", 0.35, 10.0, 2.50, 25.0, 0.9, 2.0, 1.6, 2.5, 0.95, 0.04),
-    VehicleTypeSpec(
-        "truck_semi", "trailer", 0.65, 16.5, 2.55, 25.0, 0.7, 2.0, 1.8, 2.5, 0.95, 0.04
-    ),
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """Every size and switch of the simulated highway (metres, seconds, vehicles per hour).
-
-    Attributes:
-        name: scenario name; the FCD is ``<name>_seed<seed>.xml`` and that stem is the scene.
-        seed: SUMO's random seed (departures, vehicle types, speed factors). Same seed, same
-            config and same SUMO version give the same trajectories.
-        duration_s: recorded duration after the warm-up, seconds.
-        warmup_s: simulated time before recording starts (lets the empty road fill), seconds.
-        step_s: simulation step (``--step-length``), seconds.
-        fcd_period_s: FCD output period, seconds (a multiple of ``step_s``).
-        lateral_resolution_m: sublane width (``--lateral-resolution``); lane changes are then
-            continuous lateral motion at the vehicles' lateral speed.
-        lanes: through lanes of the carriageway.
-        lane_width_m: lane width, metres.
-        road_length_m: length of the carriageway, metres.
-        merge_x_m: where the on-ramp joins (start of the acceleration lane), metres.
-        accel_lane_m: length of the acceleration lane (it ends in a lane drop), metres.
-        diverge_x_m: where the off-ramp leaves (end of the deceleration lane), metres.
-        decel_lane_m: length of the deceleration lane, metres.
-        ramp_length_m: longitudinal extent of each ramp curve, metres.
-        ramp_offset_m: how far below the carriageway's right edge the ramps start/end, metres.
-        speed_limit_m_s: carriageway speed limit (33.33 m/s = 120 km/h).
-        ramp_speed_m_s: ramp speed limit (22.22 m/s = 80 km/h).
-        main_flow_veh_h: vehicles per hour entering at the start of the carriageway.
-        on_ramp_flow_veh_h: vehicles per hour entering from the on-ramp.
-        off_ramp_share: fraction of the carriageway's vehicles that leave by the off-ramp.
-        truck_share: fraction of trucks (:data:`TRUCK_TYPES`); the rest are :data:`CAR_TYPES`.
-        car_types: the car vTypes.
-        truck_types: the truck vTypes.
-        car_follow_model: SUMO car-following model.
-        max_speed_lat_m_s: maximum lateral speed during lane changes, m/s.
-        lc_strategic: SL2015 eagerness for lane changes the route needs (ramps); 3 makes
-            exiting and merging vehicles move over early enough not to stop at a lane end.
-        lc_cooperative: willingness to make room for merging vehicles.
-        lc_assertive: willingness to accept smaller gaps; 2 keeps the merge flowing.
-        lc_speed_gain: eagerness to overtake.
-        lc_keep_right: eagerness to return to the right.
-    """
-
-    name: str = "sumo_highway"
-    seed: int = 0
-    duration_s: float = 120.0
-    warmup_s: float = 90.0
-    step_s: float = 0.1
-    fcd_period_s: float = 0.1
-    lateral_resolution_m: float = 0.8
-    lanes: int = 3
-    lane_width_m: float = 3.5
-    road_length_m: float = 2000.0
-    merge_x_m: float = 600.0
-    accel_lane_m: float = 250.0
-    diverge_x_m: float = 1550.0
-    decel_lane_m: float = 200.0
-    ramp_length_m: float = 400.0
-    ramp_offset_m: float = 50.0
-    speed_limit_m_s: float = 33.33
-    ramp_speed_m_s: float = 22.22
-    main_flow_veh_h: float = 2700.0
-    on_ramp_flow_veh_h: float = 450.0
-    off_ramp_share: float = 0.12
-    truck_share: float = 0.15
-    car_types: tuple[VehicleTypeSpec, ...] = CAR_TYPES
-    truck_types: tuple[VehicleTypeSpec, ...] = TRUCK_TYPES
-    car_follow_model: str = "IDM"
-    max_speed_lat_m_s: float = 1.0
-    lc_strategic: float = 3.0
-    lc_cooperative: float = 1.0
-    lc_assertive: float = 2.0
-    lc_speed_gain: float = 1.0
-    lc_keep_right: float = 1.0
-
-    @property
-    def scene(self) -> str:
-        """The FCD file stem and therefore the track table's scene name."""
-        return f"{self.name}_seed{self.seed}"
-
-    def validate(self) -> None:
-        """Raises :class:`InputError` for sizes that cannot make a network or a run."""
-        if self.lanes < 1:
-            raise InputError(None, f"sim.lanes {self.lanes}: need at least 1 lane")
-        if self.duration_s <= 0 or self.warmup_s < 0 or self.step_s <= 0:
-            raise InputError(None, "sim.duration_s and sim.step_s must be > 0, warmup_s >= 0")
-        ratio = self.fcd_period_s / self.step_s
-        if self.fcd_period_s <= 0 or abs(ratio - round(ratio)) > 1e-9:
-            raise InputError(
-                None, f"sim.fcd_period_s {self.fcd_period_s} is not a multiple of step_s"
-            )
-        xs = (
-            self.ramp_length_m,
-            self.merge_x_m,
-            self.merge_x_m + self.accel_lane_m,
-            self.diverge_x_m - self.decel_lane_m,
-            self.diverge_x_m,
-            self.road_length_m - 1.0,
-        )
-        if any(b <= a for a, b in zip(xs[:-1], xs[1:], strict=True)) or self.accel_lane_m <= 0:
-            raise InputError(
-                None,
-                "sim geometry: need ramp_length_m < merge_x_m < merge_x_m + accel_lane_m < "
-                "diverge_x_m - decel_lane_m < diverge_x_m < road_length_m",
-            )
-        for name in ("truck_share", "off_ramp_share"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise InputError(None, f"sim.{name} {getattr(self, name)} is not in [0, 1]")
-        if not self.car_types or (self.truck_share > 0 and not self.truck_types):
-            raise InputError(None, "sim.car_types / sim.truck_types must not be empty")
-
-
-def load_sim_config(
-    path: str | os.PathLike | None,
-    overrides=(),
-    *,
-    seed: int | None = None,
-    duration_s: float | None = None,
-) -> SimConfig:
-    """The scenario of ``cdstraj simulate``: a config file's ``get_config()`` or the defaults.
-
-    Args:
-        path: a file in ``configs/`` whose ``get_config()`` returns a :class:`SimConfig`
-            (``configs/sumo_us101.py``); ``None``: :class:`SimConfig` with a 600 s recording.
-        overrides: ``"key=value"`` field overrides (``"main_flow_veh_h=4000"``).
-        seed, duration_s: ``--seed`` / ``--duration``; ``None`` keeps the config's.
-
-    Raises:
-        InputError: a missing file, one whose ``get_config()`` is not a :class:`SimConfig`,
-            an unknown field or a value that does not parse.
-    """
-    from cdstraj_jax.config import load_config, override
-
-    if path is None:
-        cfg = override(SimConfig(duration_s=600.0), list(overrides))
-    else:
-        cfg = load_config(path, list(overrides), kind=SimConfig)
-    if seed is not None:
-        cfg = dataclasses.replace(cfg, seed=seed)
-    if duration_s is not None:
-        cfg = dataclasses.replace(cfg, duration_s=duration_s)
-    return cfg
 
 
 # --------------------------------------------------------------------------------------------
@@ -307,135 +122,6 @@ def _run(cmd: list[str], binaries: dict[str, str], cwd) -> subprocess.CompletedP
         tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-5:])
         raise RuntimeError(f"{os.path.basename(cmd[0])} failed (exit {proc.returncode}): {tail}")
     return proc
-
-
-# --------------------------------------------------------------------------------------------
-# Network and demand as plain XML
-
-
-def _bezier(p0, p1, p2, p3, n: int = 16) -> str:
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    pts = (
-        (1 - t) ** 3 * np.asarray(p0)
-        + 3 * (1 - t) ** 2 * t * np.asarray(p1)
-        + 3 * (1 - t) * t**2 * np.asarray(p2)
-        + t**3 * np.asarray(p3)
-    )
-    return " ".join(f"{x:.2f},{y:.2f}" for x, y in pts)
-
-
-def network_xml(cfg: SimConfig) -> dict[str, str]:
-    """The plain-XML network: ``{"nodes": ..., "edges": ..., "connections": ...}`` texts.
-
-    Edges run along +x with their geometry on the carriageway's left border (``y = 0``;
-    SUMO's default ``spreadType="right"`` puts the lanes below it). Ramps end/start on the
-    right border of the acceleration/deceleration lane, tangentially, so the junctions are
-    a few metres long.
-    """
-    n, w = cfg.lanes, cfg.lane_width_m
-    acc_end = cfg.merge_x_m + cfg.accel_lane_m
-    dec_beg = cfg.diverge_x_m - cfg.decel_lane_m
-    right = -n * w  # right border of the through lanes = left border of the added lane
-    r0 = cfg.merge_x_m - cfg.ramp_length_m
-    r1 = cfg.diverge_x_m + cfg.ramp_length_m
-    low = right - cfg.ramp_offset_m
-    third = cfg.ramp_length_m / 3
-    on_shape = _bezier((r0, low), (r0 + third, low), (cfg.merge_x_m - third, right),
-                       (cfg.merge_x_m, right))  # fmt: skip
-    off_shape = _bezier((cfg.diverge_x_m, right), (cfg.diverge_x_m + third, right),
-                        (r1 - third, low), (r1, low))  # fmt: skip
-    nodes = [
-        ("start", 0.0, 0.0, "dead_end"),
-        ("merge", cfg.merge_x_m, 0.0, "priority"),
-        ("accend", acc_end, 0.0, "priority"),
-        ("decbeg", dec_beg, 0.0, "priority"),
-        ("diverge", cfg.diverge_x_m, 0.0, "priority"),
-        ("end", cfg.road_length_m, 0.0, "dead_end"),
-        ("onstart", r0, low, "dead_end"),
-        ("offend", r1, low, "dead_end"),
-    ]
-    nod = "\n".join(
-        f'  <node id="{i}" x="{x:.2f}" y="{y:.2f}" type="{t}"/>' for i, x, y, t in nodes
-    )
-    main = f'speed="{cfg.speed_limit_m_s}" priority="3" width="{w}"'
-    ramp = f'speed="{cfg.ramp_speed_m_s}" priority="1" width="{w}"'
-    ramp_lane = f'<lane index="0"><param key="cdstraj.lane" value="{n + 1}"/></lane>'
-    edges = [
-        f'  <edge id="up" from="start" to="merge" numLanes="{n}" {main}/>',
-        f'  <edge id="acc" from="merge" to="accend" numLanes="{n + 1}" {main}/>',
-        f'  <edge id="mid" from="accend" to="decbeg" numLanes="{n}" {main}/>',
-        f'  <edge id="dec" from="decbeg" to="diverge" numLanes="{n + 1}" {main}/>',
-        f'  <edge id="down" from="diverge" to="end" numLanes="{n}" {main}/>',
-        f'  <edge id="onramp" from="onstart" to="merge" numLanes="1" {ramp} '
-        f'shape="{on_shape}">{ramp_lane}</edge>',
-        f'  <edge id="offramp" from="diverge" to="offend" numLanes="1" {ramp} '
-        f'shape="{off_shape}">{ramp_lane}</edge>',
-    ]
-    con = []
-
-    def c(a, b, la, lb):
-        con.append(f'  <connection from="{a}" to="{b}" fromLane="{la}" toLane="{lb}"/>')
-
-    for i in range(n):
-        c("up", "acc", i, i + 1)  # the acceleration lane is added on the right (index 0)
-        c("acc", "mid", i + 1, i)  # acc lane 0 has no successor: a lane drop, merge left
-        c("mid", "dec", i, i + 1)
-        c("dec", "down", i + 1, i)
-    c("onramp", "acc", 0, 0)
-    c("mid", "dec", 0, 0)  # rightmost lane also feeds the deceleration lane
-    c("dec", "offramp", 0, 0)
-    return {
-        "nodes": f"<nodes>\n{nod}\n</nodes>\n",
-        "edges": "<edges>\n" + "\n".join(edges) + "\n</edges>\n",
-        "connections": "<connections>\n" + "\n".join(con) + "\n</connections>\n",
-    }
-
-
-def routes_xml(cfg: SimConfig) -> str:
-    """The demand: the vTypes in one ``vTypeDistribution`` and three Poisson flows."""
-    end = cfg.warmup_s + cfg.duration_s
-    types = []
-    groups = ((cfg.car_types, 1.0 - cfg.truck_share), (cfg.truck_types, cfg.truck_share))
-    for specs, group_share in groups:
-        total = sum(s.share for s in specs) or 1.0
-        for s in specs:
-            p = group_share * s.share / total
-            if p <= 0:
-                continue
-            types.append(
-                f'    <vType id="{s.id}" vClass="{s.vclass}" probability="{p:.6f}" '
-                f'length="{s.length_m}" width="{s.width_m}" minGap="{s.min_gap_m}" '
-                f'maxSpeed="{s.max_speed_m_s}" accel="{s.accel_m_s2}" decel="{s.decel_m_s2}" '
-                f'tau="{s.tau_s}" speedFactor="{s.speed_factor}" speedDev="{s.speed_dev}" '
-                f'carFollowModel="{cfg.car_follow_model}" laneChangeModel="SL2015" '
-                f'latAlignment="center" maxSpeedLat="{cfg.max_speed_lat_m_s}" '
-                f'lcStrategic="{cfg.lc_strategic}" lcCooperative="{cfg.lc_cooperative}" '
-                f'lcAssertive="{cfg.lc_assertive}" lcSpeedGain="{cfg.lc_speed_gain}" '
-                f'lcKeepRight="{cfg.lc_keep_right}"/>'
-            )
-    main_exit = cfg.main_flow_veh_h * cfg.off_ramp_share / 3600.0
-    main_through = cfg.main_flow_veh_h * (1.0 - cfg.off_ramp_share) / 3600.0
-    ramp_rate = cfg.on_ramp_flow_veh_h / 3600.0
-    flows = []
-    for fid, route, rate, lane in (
-        ("through", "up acc mid dec down", main_through, "random"),
-        ("exit", "up acc mid dec offramp", main_exit, "random"),
-        ("enter", "onramp acc mid dec down", ramp_rate, "0"),
-    ):
-        if rate <= 0:
-            continue
-        flows.append(
-            f'    <flow id="{fid}" type="mix" begin="0" end="{end}" period="exp({rate:.6f})" '
-            f'departLane="{lane}" departSpeed="max" departPos="base">'
-            f'<route edges="{route}"/></flow>'
-        )
-    return (
-        '<routes>\n  <vTypeDistribution id="mix">\n'
-        + "\n".join(types)
-        + "\n  </vTypeDistribution>\n"
-        + "\n".join(flows)
-        + "\n</routes>\n"
-    )
 
 
 # --------------------------------------------------------------------------------------------
