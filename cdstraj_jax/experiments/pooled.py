@@ -173,8 +173,9 @@ def render_pooled(name: str, root: Path, records: dict[str, dict]) -> list[str]:
         "",
         f"The {len(plan['scenes'])} scenes dealt into {plan['folds']} folds (seed "
         f"{plan['seed']}; {' / '.join(map(str, sizes))} scenes). Each fold's runs train on the "
-        f"other folds' scenes less {' or '.join(map(str, vals))} inner validation scenes, which "
-        "choose the checkpoint (and stop early), and are scored on the fold's own windows. "
+        f"other folds' scenes less {' or '.join(map(str, vals))} scene{'s' * (vals != [1])} "
+        "of inner validation, on which the checkpoint is chosen (and training stopped early), "
+        "and are scored on the fold's own windows. "
         f"Pooled, that is {first['windows']:,} windows of {first['vehicles']} vehicles, each "
         "scored once, by a model that never trained or selected on its scene. RMSE in metres "
         "(the most probable maneuver's mode, best checkpoint) with its "
