@@ -31,7 +31,8 @@ from cdstraj_jax.config import (
     refit,
 )
 from cdstraj_jax.data.augment import mirror_batch
-from cdstraj_jax.data.dataset import SampleDataset, write_samples
+from cdstraj_jax.data.dataset import write_samples
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.data.schema import make_track_table, read_tracks, write_tracks
 from cdstraj_jax.errors import InputError, TrainingDiverged
 

@@ -386,7 +386,7 @@ def plot_run(
 
     import jax
 
-    from cdstraj_jax.data.dataset import SampleDataset
+    from cdstraj_jax.data.sample_dataset import SampleDataset
     from cdstraj_jax.evaluation import ensemble as ens
     from cdstraj_jax.evaluation.evaluate import load_predictor, point_fn, sampling
     from cdstraj_jax.models import cdstraj as model

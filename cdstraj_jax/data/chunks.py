@@ -217,7 +217,7 @@ def window_bucket(task: BucketTask, schema: pa.Schema) -> tuple[int, SplitStats]
     Returns:
         ``(samples, stats)``; no file is written for a bucket without samples.
     """
-    from cdstraj_jax.data.dataset import to_arrow
+    from cdstraj_jax.data.sample_format import to_arrow
 
     with pa.ipc.open_stream(task.spill) as reader:
         points = reader.read_all()

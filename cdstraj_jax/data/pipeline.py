@@ -8,8 +8,9 @@ import os
 
 from cdstraj_jax.config import DataConfig
 from cdstraj_jax.data import formats
-from cdstraj_jax.data.dataset import summarize_samples, write_samples
+from cdstraj_jax.data.dataset import write_samples
 from cdstraj_jax.data.formats.ngsim import METADATA_KEY as DUPLICATES_KEY
+from cdstraj_jax.data.sample_dataset import summarize_samples
 from cdstraj_jax.data.schema import merge_track_summaries, partial_track_summary
 from cdstraj_jax.data.track_store import TrackWriter, summarize_track_file
 from cdstraj_jax.errors import InputError

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cdstraj_jax.config import Config, from_dict
-from cdstraj_jax.data.dataset import SampleDataset
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation import ensemble as ens
 from cdstraj_jax.evaluation.baselines import BASELINES, baseline_predict

@@ -32,7 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from cdstraj_jax.data.dataset import SampleDataset
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.data.windows import to_scene
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation import ensemble as ens

@@ -22,8 +22,8 @@ import numpy as np
 from jax.sharding import Mesh
 
 from cdstraj_jax.config import Config
-from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.loader import Prefetch
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.errors import InputError, TrainingDiverged
 from cdstraj_jax.training import distributed
 from cdstraj_jax.training.checkpoint import Checkpointer

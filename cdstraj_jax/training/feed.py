@@ -19,7 +19,8 @@ from jax.sharding import PartitionSpec as P
 
 from cdstraj_jax.config import Config, DataConfig
 from cdstraj_jax.data.augment import mirror_batch
-from cdstraj_jax.data.dataset import MANIFEST, SampleDataset
+from cdstraj_jax.data.sample_dataset import SampleDataset
+from cdstraj_jax.data.sample_format import MANIFEST
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.models import cdstraj as model
 

@@ -46,7 +46,7 @@ from jax.sharding import PartitionSpec as P
 
 from cdstraj_jax.config import Config
 from cdstraj_jax.config_rules import validate as validate_config
-from cdstraj_jax.data.dataset import SampleDataset
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.evaluation.evaluate import evaluate_params
 from cdstraj_jax.io import LOCK_NAME, directory_lock

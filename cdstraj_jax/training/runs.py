@@ -19,7 +19,7 @@ import jax
 import optax
 
 from cdstraj_jax.config import Config, config_diff, from_dict, to_dict, to_record
-from cdstraj_jax.data.dataset import SampleDataset
+from cdstraj_jax.data.sample_dataset import SampleDataset
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.io import write_json
 from cdstraj_jax.training.checkpoint import CHECKPOINT_KINDS, Checkpointer
