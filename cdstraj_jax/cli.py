@@ -55,7 +55,7 @@ def cmd_convert(args):
 
     options = _parse_options(args.option)
     if args.map:
-        from cdstraj_jax.data.formats.tracks import parse_mapping
+        from cdstraj_jax.data.formats.tracks_mapping import parse_mapping
 
         options["mapping"] = parse_mapping(args.map)
     for key in ("units", "hz", "time_unit", "net", "workers"):

@@ -84,7 +84,7 @@ from cdstraj_jax.data.formats.text import (
     numeric_column,
     read_csv,
 )
-from cdstraj_jax.data.formats.tracks import sorted_codes
+from cdstraj_jax.data.formats.tracks_columns import sorted_codes
 from cdstraj_jax.data.schema import concat_tracks, make_track_table
 from cdstraj_jax.errors import InputError
 
