@@ -2,7 +2,7 @@
 
 A scene of a track table (sorted by agent) is read in pieces of whole agents
 (:func:`cdstraj_jax.data.track_store.scan_tracks`). Each piece is resampled onto the base grid
-(:func:`cdstraj_jax.data.windows.grid_points`) and its grid points are spilled to the scene's
+(:func:`cdstraj_jax.data.scene_grid.grid_points`) and its grid points are spilled to the scene's
 time buckets: bucket ``k`` holds every point of grid frames ``[k B - back, (k + 1) B + ahead)``
 (``B = bucket_frames``; ``back``, ``ahead``: :func:`cdstraj_jax.data.windows.margins`), so it
 holds everything the samples with ``t0`` in ``[k B, (k + 1) B)`` read. Each bucket is then
@@ -28,16 +28,9 @@ import pyarrow as pa
 
 from cdstraj_jax.config import DataConfig
 from cdstraj_jax.data.sample_stats import SplitStats
+from cdstraj_jax.data.scene_grid import check_rate, dense_grid, grid_points, scene_dt
 from cdstraj_jax.data.track_store import piece_arrays, scan_tracks
-from cdstraj_jax.data.windows import (
-    _scene_dt,
-    candidate_samples,
-    check_rate,
-    dense_grid,
-    grid_points,
-    margins,
-    samples_at,
-)
+from cdstraj_jax.data.windows import candidate_samples, margins, samples_at
 from cdstraj_jax.errors import InputError
 
 BUCKET_S = 30.0
@@ -115,7 +108,7 @@ class SceneSpill:
 
     def add(self, rows: dict) -> None:
         """Adds whole agents (:func:`piece_arrays` of a piece of this scene)."""
-        dt = _scene_dt(rows["t"], rows["frame"], rows["agent_id"], self.scene, self.source)
+        dt = scene_dt(rows["t"], rows["frame"], rows["agent_id"], self.scene, self.source)
         if dt is not None:
             if self.dt_src is None:
                 check_rate(dt, self.scene, self.cfg, self.source)
