@@ -440,20 +440,19 @@ def test_timestep_spacing_reaches_the_sampler(tiny_params, batch):
 
 def test_prediction_reaches_the_loss_and_the_sampler(tiny_params, batch):
     """``diffusion.prediction`` sets the denoising loss's target and how the sampler reads the
-    same network's output: ``x0`` and ``v`` give another loss and other units than ``None``
-    (ε) from the same parameters and key; an unknown kind is refused when the model is
-    built."""
+    same network's output: ``x0`` and ``v`` give another loss and other units than ``eps``
+    from the same parameters and key; an unknown kind is refused when the model is built."""
 
     def with_prediction(p):
         cfg = dataclasses.replace(TINY, diffusion=dataclasses.replace(TINY.diffusion, prediction=p))
         return dataclasses.replace(tiny_params, arch=models.Architecture.of(cfg))
 
     key = jax.random.key(0)
-    # None (ε) is TINY itself, so its loss and units reuse the compiles other tests share.
-    kinds = (None, "x0", "v")
+    # eps is TINY itself, so its loss and units reuse the compiles other tests share.
+    assert TINY.diffusion.prediction == "eps"
+    kinds = ("eps", "x0", "v")
     losses = {p: train_apply(with_prediction(p), train_inputs(batch), key).eps_loss for p in kinds}
     units = {p: run(with_prediction(p), batch, key).nbr_units for p in kinds}
-    losses["eps"], units["eps"] = losses[None], units[None]
     for p in ("x0", "v"):
         assert np.isfinite(float(losses[p]))
         assert abs(float(losses[p]) - float(losses["eps"])) > 1e-4, p
