@@ -29,7 +29,13 @@ from cdstraj_jax.diffusion.samplers import (
     inference_timesteps,
     sampler_from_name,
 )
-from cdstraj_jax.diffusion.sampling import sample, standard_normal
+from cdstraj_jax.diffusion.sampling import (
+    merge_static,
+    sample,
+    split_sampler,
+    split_static,
+    standard_normal,
+)
 from cdstraj_jax.diffusion.schedules import (
     BETA_SCHEDULES,
     Schedule,
@@ -62,6 +68,7 @@ __all__ = [
     "TIMESTEP_SPACINGS",
     "linear_betas",
     "make_schedule",
+    "merge_static",
     "posterior",
     "predict_x0",
     "prediction_target",
@@ -70,6 +77,8 @@ __all__ = [
     "register_beta_schedule",
     "sample",
     "sampler_from_name",
+    "split_sampler",
+    "split_static",
     "schedule_from_betas",
     "sigmoid_betas",
     "standard_normal",

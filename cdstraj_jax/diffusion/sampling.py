@@ -24,7 +24,7 @@ from jax import lax
 from cdstraj_jax.diffusion.samplers import DDPM, Sampler, sampler_from_name
 from cdstraj_jax.diffusion.schedules import Schedule
 
-__all__ = ["sample", "standard_normal"]
+__all__ = ["merge_static", "sample", "split_sampler", "split_static", "standard_normal"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -54,14 +54,17 @@ class _Static:
         )
 
 
-def _split(obj):
+def split_static(obj) -> tuple[list, _Static]:
+    """``obj``'s array leaves (to pass to ``jit`` as traced arguments) and everything else
+    (its treedef and non-array leaves: static, hashable); :func:`merge_static` inverts it."""
     leaves, treedef = jax.tree_util.tree_flatten(obj)
     dynamic = [leaf if _is_array(leaf) else None for leaf in leaves]
     static = tuple(None if _is_array(leaf) else leaf for leaf in leaves)
     return dynamic, _Static(treedef, static)
 
 
-def _merge(dynamic, static: _Static):
+def merge_static(dynamic: list, static: _Static):
+    """The object :func:`split_static` split."""
     leaves = [d if s is None else s for d, s in zip(dynamic, static.leaves, strict=True)]
     return jax.tree_util.tree_unflatten(static.treedef, leaves)
 
@@ -151,6 +154,12 @@ def _traced_numbers(sampler):
     return jax.tree.map(leaf, sampler)
 
 
+def split_sampler(sampler) -> tuple[list, _Static]:
+    """:func:`split_static` of a sampler with its Python numbers made arrays: its numeric
+    fields (η) are traced, its structure static, wherever a jitted function takes it."""
+    return split_static(_traced_numbers(sampler))
+
+
 @functools.partial(
     jax.jit,
     static_argnames=(
@@ -179,9 +188,9 @@ def _sample_jit(
     unroll,
     predraw_noise,
 ):
-    eps_fn = _merge(fn_dynamic, fn_static)
-    prepare_fn = None if prep_static is None else _merge(prep_dynamic, prep_static)
-    sampler = _merge(sampler_dynamic, sampler_static)
+    eps_fn = merge_static(fn_dynamic, fn_static)
+    prepare_fn = None if prep_static is None else merge_static(prep_dynamic, prep_static)
+    sampler = merge_static(sampler_dynamic, sampler_static)
 
     timesteps, prev = sampler.timesteps(schedule.num_steps)
     coeffs = sampler.coefficients(schedule, timesteps, prev)
@@ -290,12 +299,12 @@ def sample(
     elif isinstance(sampler, str):
         sampler = sampler_from_name(sampler)
     sampler.timesteps(schedule.num_steps)  # validates steps <= Γ before tracing
-    fn_dynamic, fn_static = _split(eps_fn)
+    fn_dynamic, fn_static = split_static(eps_fn)
     if prepare_fn is None:
         prep_dynamic, prep_static = None, None
     else:
-        prep_dynamic, prep_static = _split(prepare_fn)
-    sampler_dynamic, sampler_static = _split(_traced_numbers(sampler))
+        prep_dynamic, prep_static = split_static(prepare_fn)
+    sampler_dynamic, sampler_static = split_sampler(sampler)
     return _sample_jit(
         fn_dynamic,
         prep_dynamic,

@@ -38,9 +38,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cdstraj_jax import diffusion
 from cdstraj_jax.errors import InputError
 from cdstraj_jax.models import cdstraj as model
-from cdstraj_jax.models.cdstraj import merge_static, split_static
 
 STRATEGIES = ("vmap", "map")
 """How :func:`predict_members` maps over the members: ``jax.vmap`` or ``jax.lax.map``."""
@@ -144,7 +144,7 @@ def _predict_members(
         key=key,
         train=False,
         schedule=schedule,
-        sampler=merge_static(sampler_dynamic, sampler_static),
+        sampler=diffusion.merge_static(sampler_dynamic, sampler_static),
         num_units=num_units,
         return_units=return_units,
     )
@@ -180,7 +180,7 @@ def predict_members(
         raise ValueError(f"strategy {strategy!r}: one of {', '.join(STRATEGIES)}")
     # Only the parameters are traced: the members' names are not part of the program, so
     # another ensemble of the same architecture and size reuses the compilation.
-    sampler_dynamic, sampler_static = split_static(sampler)
+    sampler_dynamic, sampler_static = diffusion.split_sampler(sampler)
     return _predict_members(
         ensemble.params,
         model.model_inputs(batch),

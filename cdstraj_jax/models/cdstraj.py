@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import numbers
 from typing import Any
 
 import jax
@@ -251,25 +250,6 @@ def apply(
     )
 
 
-def split_static(tree) -> tuple[list, tuple]:
-    """``tree``'s numeric leaves (traced) and the rest (static, hashable)."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    dyn = [
-        isinstance(x, jax.Array | np.ndarray | np.generic)
-        or (isinstance(x, numbers.Real) and not isinstance(x, bool))
-        for x in leaves
-    ]
-    dynamic = [x if d else None for x, d in zip(leaves, dyn, strict=True)]
-    static = (treedef, tuple(None if d else x for x, d in zip(leaves, dyn, strict=True)))
-    return dynamic, static
-
-
-def merge_static(dynamic: list, static: tuple):
-    treedef, leaves = static
-    merged = [s if d is None else d for d, s in zip(dynamic, leaves, strict=True)]
-    return jax.tree_util.tree_unflatten(treedef, merged)
-
-
 @functools.partial(jax.jit, static_argnames=("sampler_static", "num_units", "return_units"))
 def _predict(
     params, batch, key, schedule, sampler_dynamic, *, sampler_static, num_units, return_units
@@ -281,7 +261,7 @@ def _predict(
         key=key,
         train=False,
         schedule=schedule,
-        sampler=merge_static(sampler_dynamic, sampler_static),
+        sampler=diffusion.merge_static(sampler_dynamic, sampler_static),
         num_units=num_units,
         return_units=return_units,
     )
@@ -303,7 +283,7 @@ def predict(
     the same shape, other parameters (another seed), another schedule of the same ``Γ`` or
     another η reuse the compilation. Arguments as :func:`apply`.
     """
-    sampler_dynamic, sampler_static = split_static(sampler)
+    sampler_dynamic, sampler_static = diffusion.split_sampler(sampler)
     return _predict(
         params,
         model_inputs(batch),
