@@ -25,6 +25,7 @@ from cdstraj_jax.errors import InputError
 from cdstraj_jax.training import loop
 from cdstraj_jax.training.checkpoint import Checkpointer
 from tests.conftest import tiny_tracks
+from tests.helpers import TINY
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 300  # a hung collective fails the test instead of blocking the suite
@@ -32,6 +33,11 @@ TIMEOUT_S = 300  # a hung collective fails the test instead of blocking the suit
 # 48 training samples in 5 shards (10 each, the last 8): the two readers are dealt unequal
 # shares of them, and the shorter one pads its last batches.
 DATA_CFG = DataConfig(t0_stride=16, split_fractions=(0.6, 0.2, 0.2), shard_size=10)
+# The tests' tiny model without diffusion and the temporal LSTM: a third of the compile time of
+# the train step and of the validation, which dominate this test; tests/test_training.py checks
+# the full model's sharded step against one device's.
+MODEL = dataclasses.replace(TINY.model, use_diffusion=False, use_temporal_encoder=False)
+
 CONFIG_FILE = f"""
 from cdstraj_jax.config import Config, DataConfig, DiffusionConfig, ModelConfig, TrainConfig
 
@@ -40,29 +46,8 @@ def get_config():
     return Config(
         name="tiny-distributed",
         data=DataConfig(**{DATA_CFG.__dict__!r}),
-        model=ModelConfig(
-            embed_dim=8,
-            encoder_dim=16,
-            num_heads=2,
-            head_dim=8,
-            decoder_dim=16,
-            context_dim=16,
-            context_layers=1,
-            context_heads=2,
-            context_ffn_dim=32,
-            denoiser_hidden=(32, 32),
-            time_embed_dim=8,
-            omega_dim=16,
-            max_neighbours=8,
-            # No diffusion and no temporal LSTM: a third of the compile time of the train step
-            # and of the validation, which dominate this test; tests/test_training.py checks
-            # the full model's sharded step against one device's.
-            use_diffusion=False,
-            use_temporal_encoder=False,
-        ),
-        diffusion=DiffusionConfig(
-            num_steps=10, max_neighbours=4, num_units=3, train_units=2, sampler_steps=2
-        ),
+        model=ModelConfig(**{MODEL.__dict__!r}),
+        diffusion=DiffusionConfig(**{TINY.diffusion.__dict__!r}),
         train=TrainConfig(
             batch_size=8,
             eval_batch_size=32,
