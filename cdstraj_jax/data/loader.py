@@ -217,8 +217,12 @@ class Prefetch:
             raise StopIteration
         return item
 
-    def close(self):
+    def close(self, timeout: float = 60.0):
+        """Stops the thread and waits for it: a thread still inside native code (a Parquet
+        read, a device copy) when the interpreter exits aborts the process."""
         self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout)
 
     def __del__(self):
         self._stop.set()
