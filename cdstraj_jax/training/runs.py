@@ -115,7 +115,9 @@ def load_run(workdir: str | os.PathLike, *, which: str = "best", data: SampleDat
     try:
         if which == "best" and ck.best.best_step() is None:
             which = "last"
-        target = init_state(cfg, make_optimizer(cfg, 1))
+        # shapes only: restoring needs the structure, and building real arrays would compile
+        # every initializer eagerly (seconds per load)
+        target = jax.eval_shape(lambda: init_state(cfg, make_optimizer(cfg, 1)))
         try:
             state, meta = ck.restore(target, which=which)
         except InputError:
