@@ -1,12 +1,13 @@
-"""Regenerates the bundled track table ``cdstraj_jax/data/bundled/sumo_highway.parquet``.
+"""Regenerates a bundled track table in ``cdstraj_jax/data/bundled/``.
 
 Needs SUMO (the ``sim`` extra: ``pip install 'cdstraj-jax[sim]'``). Runs one short simulation
 of :mod:`cdstraj_jax.data.simulate`'s highway per seed, converts each FCD with the SUMO reader,
 keeps the road section around the on-ramp merge, rounds the floats (see ``ROUND``) and writes
 one zstd-compressed track table. Same seeds, same SUMO version -> the same bytes::
 
-    python benchmarks/make_bundled_data.py            # rewrite the bundled file
-    python benchmarks/make_bundled_data.py --check    # rebuild in a temp dir, compare bytes
+    python benchmarks/make_bundled_data.py --dataset congested          # the demo's data
+    python benchmarks/make_bundled_data.py --dataset highway            # free flow
+    python benchmarks/make_bundled_data.py --dataset congested --check  # rebuild, compare bytes
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from cdstraj_jax.data.bundled import bundled_tracks_path
+from cdstraj_jax.data.bundled import SUMO_CONGESTED, SUMO_HIGHWAY, bundled_tracks_path
 from cdstraj_jax.data.schema import (
     TRACK_SCHEMA,
     concat_tracks,
@@ -37,6 +38,18 @@ from cdstraj_jax.io import atomic_path
 
 SEEDS = tuple(range(10))
 CONFIG = SimConfig(duration_s=30.0, warmup_s=90.0)
+# configs/sumo_us101.py's congested merge (72 km/h limit, demand above the merge's capacity,
+# a 100 m acceleration lane), recorded for 60 s after the queues have formed.
+CONGESTED = SimConfig(
+    name="sumo_us101",
+    duration_s=60.0,
+    warmup_s=300.0,
+    speed_limit_m_s=20.0,
+    main_flow_veh_h=6000.0,
+    on_ramp_flow_veh_h=2400.0,
+    accel_lane_m=100.0,
+)
+DATASETS = {"congested": (SUMO_CONGESTED, CONGESTED), "highway": (SUMO_HIGHWAY, CONFIG)}
 X_RANGE_M = (450.0, 1050.0)  # the on-ramp's last 150 m, the acceleration lane, the merge
 # Decimal places kept per column: SUMO writes positions and speeds in cm and angles in
 # 0.01 degrees (--precision 2), so mm and 1e-5 rad lose nothing and compress ~2x better.
@@ -127,16 +140,20 @@ def stats(path: Path) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--dataset", choices=sorted(DATASETS), default="congested", help="default: %(default)s"
+    )
     parser.add_argument("--out", type=Path, default=None, help="output file (default: bundled)")
     parser.add_argument("--check", action="store_true", help="rebuild and compare, write nothing")
     args = parser.parse_args(argv)
-    target = bundled_tracks_path(must_exist=False)
+    name, config = DATASETS[args.dataset]
+    target = bundled_tracks_path(name, must_exist=False)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
-        table, warnings = build(work / "sims")
+        table, warnings = build(work / "sims", config=config)
         out = work / "check.parquet" if args.check else (args.out or target)
-        write(table, out, provenance())
+        write(table, out, provenance(config=config))
         info = stats(out)
         info["sumo_warnings"] = warnings
         if args.check:

@@ -29,7 +29,7 @@ import numpy as np
 
 from cdstraj_jax import diffusion
 from cdstraj_jax.config import Config, load_config, override
-from cdstraj_jax.data.bundled import bundled_tracks_path
+from cdstraj_jax.data.bundled import SUMO_HIGHWAY, bundled_tracks_path
 from cdstraj_jax.data.dataset import SampleDataset
 from cdstraj_jax.data.pipeline import make_windows
 from cdstraj_jax.evaluation import ensemble as ens
@@ -69,7 +69,7 @@ def bundled_samples(cfg: Config):
     """
     with tempfile.TemporaryDirectory() as tmp:
         data = override(cfg, ["data.t0_stride=10", "data.split_scenes=null"]).data
-        make_windows(bundled_tracks_path(), os.path.join(tmp, "s"), data)
+        make_windows(bundled_tracks_path(SUMO_HIGHWAY), os.path.join(tmp, "s"), data)
         yield SampleDataset(os.path.join(tmp, "s"))
 
 

@@ -235,6 +235,7 @@ def cmd_plot(args):
         seed=args.seed,
         which=args.checkpoint,
         overwrite=args.overwrite,
+        tracks=args.tracks,
         **_sampling_kwargs(args),
     ):
         print(path)

@@ -249,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="directory for the PNGs")
     pl.add_argument("--num", type=int, default=4, help="scenes to draw")
     pl.add_argument("--overwrite", action="store_true", help="replace figures in --out")
+    pl.add_argument(
+        "--tracks", default=None, help="the track table --data was windowed from: draw its lanes"
+    )
     _add_sampling_args(pl)
     pl.set_defaults(func=cmd_plot)
 

@@ -1,6 +1,6 @@
 """``cdstraj demo``: the main job on the bundled data, end to end, printing where outputs are.
 
-bundled SUMO highway tracks → windowed samples → train (:func:`demo_config`) → evaluate
+bundled congested SUMO tracks → windowed samples → train (:func:`demo_config`) → evaluate
 against the constant-velocity baseline on the test split → plot scenes and training curves.
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import time
 from pathlib import Path
 
 from cdstraj_jax.config import Config, DataConfig, DiffusionConfig, ModelConfig, TrainConfig
@@ -19,7 +20,11 @@ def demo_config() -> Config:
     """The demo configuration (``configs/demo.py`` returns it)."""
     return Config(
         name="demo",
-        data=DataConfig(t0_stride=5),
+        # a t0 every 0.7 s: 31.5k training windows, what one epoch per stage covers in the
+        # 3-minute budget on 2 cores (every 0.5 s gives 26 % at 5 s on validation, but takes
+        # 4 minutes; every 1 s only 13 %)
+        # val and test a t0 every 1 s: 2.8k and 5.5k windows, seconds of evaluation fewer
+        data=DataConfig(t0_stride=7, eval_t0_stride=10),
         model=ModelConfig(
             embed_dim=16,
             encoder_dim=32,
@@ -31,6 +36,9 @@ def demo_config() -> Config:
             context_ffn_dim=128,
             denoiser_hidden=(128, 128),
             omega_dim=64,
+            # the nearest 12 of the 39 grid slots: dense traffic fills most of them, and the
+            # far ones cost a fifth of the step time
+            max_neighbours=12,
             # CV from the last history step, as the baseline extrapolates: SUMO's positions
             # carry no noise to average out, and on validation it is 6 % better (mean RMSE
             # 2.22 m against 2.36 m with the 3-frame default; docs/results.md)
@@ -41,11 +49,16 @@ def demo_config() -> Config:
         ),
         train=TrainConfig(
             batch_size=64,
-            learning_rate=2e-3,
-            mse_epochs=2,
-            nll_epochs=3,
+            # 4e-3 against 2e-3: validation mean RMSE 2.86 against 2.90 m (one seed each)
+            learning_rate=4e-3,
+            mse_epochs=1,
+            nll_epochs=1,
+            # lane changes are 12 % of the windows: at weight 1 the lateral head learns the
+            # majority class (validation accuracy 0.876 against a 0.875 share, a t0 every
+            # 0.5 s), at 4 it reaches 0.909 (docs/results.md, the demo)
+            maneuver_weight=4.0,
             warmup_steps=50,
-            checkpoint_every_steps=200,
+            checkpoint_every_steps=1000,
             val_num_units=4,
             mirror_prob=0.5,
         ),
@@ -88,6 +101,7 @@ def run_demo(
     *,
     overwrite: bool = False,
     cfg: Config | None = None,
+    tracks: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> dict:
     """Runs the whole demo in ``workdir`` and returns the evaluation results.
@@ -110,18 +124,20 @@ def run_demo(
     from cdstraj_jax.viz import plot_run
 
     cfg = demo_config() if cfg is None else cfg
-    tracks = bundled_tracks_path()
-    print(f"[demo] bundled tracks: {tracks}")
+    start = time.perf_counter()
+    tracks = bundled_tracks_path() if tracks is None else Path(tracks)
+    print(f"[demo] tracks: {tracks}")
     print(format_summary(inspect(tracks)))
     samples = workdir / "samples"
     summary = make_windows(tracks, samples, cfg.data)
-    print(f"[demo] samples: {samples}")
+    print(f"[demo] samples: {samples} ({_since(start)})")
     print(format_summary(summary["splits"]))
     run = workdir / "train"
     out = train(cfg, run, samples, progress=progress)
     if out["status"] == "interrupted":  # train checkpointed and returned: the demo stops too
         raise Terminated(143) if out.get("signal") == "SIGTERM" else KeyboardInterrupt
-    print(f"[demo] trained {out['step']} steps: {run}")
+    print(f"[demo] trained {out['step']} steps: {run} ({_since(start)})")
+    print("[demo] evaluating on the test and validation splits ...", flush=True)
     results = {
         "model": evaluate_run(run, samples, "test", progress=progress),
         "cv": evaluate_run(run, samples, "test", baseline="cv"),
@@ -131,11 +147,16 @@ def run_demo(
     figures = []
     print("[demo] plotting 4 test scenes and the training curves ...", flush=True)
     try:
-        figures = plot_run(run, samples, workdir / "figures", split="test", num=4)
+        figures = plot_run(run, samples, workdir / "figures", split="test", num=4, tracks=tracks)
     except InputError as e:  # matplotlib missing: everything else is done
         print(f"[demo] no figures: {e}")
+    print(f"[demo] done ({_since(start)})")
     print(report(results, summary["splits"], workdir, figures))
     return results
+
+
+def _since(start: float) -> str:
+    return f"{time.perf_counter() - start:.0f} s since the start"
 
 
 def report(results: dict, splits: dict, workdir: Path, figures: list[str]) -> str:

@@ -64,6 +64,7 @@ def plot_scene(
     names: list[str] | None = None,
     legend_modes: int | None = None,
     point=None,
+    lanes=None,
 ) -> None:
     """Draws one sample with its predictions to a PNG.
 
@@ -83,9 +84,11 @@ def plot_scene(
             ensemble's pooled mixture has ``E · 6``); the rest are drawn unnamed.
         point: ``[F, 2]`` a point prediction that is not one of the modes (an ensemble's
             mean point), drawn dotted.
+        lanes: ``[P, 2]`` lane-line polylines in the agent frame
+            (:func:`~cdstraj_jax.data.lane_lines.lane_lines`), drawn thin and dash-dotted.
     """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(11, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(13, 4.2), dpi=110)
     hist, fut, fmask = sample["hist"], sample["fut"], np.asarray(sample["fut_mask"], bool)
     nh, nhm = sample["nbr_hist"], np.asarray(sample["nbr_hist_mask"], bool)
     nf, nfm = sample["nbr_fut"], np.asarray(sample["nbr_fut_mask"], bool)
@@ -131,7 +134,9 @@ def plot_scene(
                 label=once("neighbours: Ω's future (from the units)"),
             )
     ax.plot(*hist.T, color="k", lw=2.0, label="history (3 s)")
-    ax.add_patch(plt.Rectangle((-2.25, -0.9), 4.5, 1.8, color="k", alpha=0.8))
+    ax.add_patch(
+        plt.Rectangle((-2.25, -0.9), 4.5, 1.8, color="k", alpha=0.8, label="target: box at t0")
+    )
     if fmask.any():
         ax.plot(*fut[fmask].T, color="tab:green", lw=2.0, label="true future")
     if modes is not None:
@@ -155,6 +160,8 @@ def plot_scene(
             if rank < top_modes and sigma is not None:
                 for k in steps:
                     if k < modes.shape[1]:
+                        if rank == 0 and k == steps[0]:
+                            ax.plot([], [], color=colors[0], lw=0.8, label="1σ ellipses at 1-5 s")
                         _ellipse(
                             ax,
                             modes[m, k],
@@ -178,9 +185,16 @@ def plot_scene(
     lo, hi = ax.get_ylim()
     lo, hi = min(lo, -6.0), max(hi, 6.0)
     ax.set_ylim(lo, hi)
+    # the lanes are context: drawn within the limits the trajectories set, never widening them
+    xlim = ax.get_xlim()
+    for line in lanes or ():
+        ax.plot(*np.asarray(line).T, color="0.7", lw=0.8, ls="-.", label=once("lane lines"))
+    ax.set_xlim(xlim)
+    ax.set_ylim(lo, hi)
     ax.set_ylabel("y, left (m; stretched)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=7, ncol=2)
+    # beside the axes, so that no layer hides under it
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
@@ -368,9 +382,13 @@ def plot_run(
     schedule=None,
     sampler=None,
     num_units: int | None = None,
+    tracks=None,
 ) -> list[str]:
     """Scene PNGs of a run's predictions on ``num`` samples of ``split``, and its training
     curves; returns the written paths.
+
+    ``tracks`` is the track table the samples were windowed from (a path); with it, each
+    scene shows its lane lines (:func:`~cdstraj_jax.data.lane_lines.lane_lines`).
 
     ``schedule``, ``sampler`` and ``num_units`` say how the units are sampled
     (:func:`~cdstraj_jax.evaluation.evaluate.sampling`; ``None``: the run's own).
@@ -427,6 +445,7 @@ def plot_run(
         points = units_all = pred_mask = None
         if out.nbr_units is not None:
             units_all, pred_mask = np.asarray(out.nbr_units), np.asarray(out.nbr_pred_mask)
+    lanes_of = _lanes_from(tracks)
     written = []
     for j, i in enumerate(idx):
         sample = {k: v[i] for k, v in arrays.items()}
@@ -444,6 +463,7 @@ def plot_run(
             nbr_samples=units,
             sample_hz=cfg.data.sample_hz,
             point=None if points is None else points[j],
+            lanes=lanes_of(sample),
             **extra,
         )
         written.append(str(path))
@@ -456,3 +476,29 @@ def plot_run(
         )
         written.append(str(path))
     return written
+
+
+def _lanes_from(tracks):
+    """``sample -> lane lines`` from a track table's rows of the sample's scene (``None``
+    tracks: none)."""
+    if tracks is None:
+        return lambda sample: None
+    import pyarrow.compute as pc
+
+    from cdstraj_jax.data.lane_lines import lane_lines
+    from cdstraj_jax.data.schema import read_tracks
+
+    table = read_tracks(tracks)
+
+    def lanes(sample: dict):
+        rows = table.filter(pc.equal(table["scene"], str(sample["scene"])))
+        return lane_lines(
+            rows["t"].to_numpy(),
+            np.stack([rows["x"].to_numpy(), rows["y"].to_numpy()], axis=1),
+            pc.fill_null(rows["lane"], -1).to_numpy(),  # -1: unknown
+            origin=(float(sample["origin_x"]), float(sample["origin_y"])),
+            rotation=float(sample["rotation"]),
+            t0=float(sample["t0"]),
+        )
+
+    return lanes

@@ -1,4 +1,4 @@
-"""The demo: the bundled SUMO highway data, trained for a few minutes on a laptop CPU.
+"""The demo: the bundled congested SUMO data, trained in under 3 minutes on 2 CPU cores.
 
 ``cdstraj demo`` uses it; by hand::
 
@@ -7,8 +7,9 @@
         --config configs/demo.py --out runs/demo/samples
     cdstraj train --config configs/demo.py --workdir runs/demo/train --data runs/demo/samples
 
-Smaller than the paper's model (encoder 32, decoder 64, 2 × 128 noise estimator) and a
-t0 every 0.5 s instead of every 0.1 s, so that the whole job fits in a few minutes.
+Smaller than the paper's model (encoder 32, decoder 64, 2 × 128 noise estimator, the nearest
+12 neighbours), a t0 every 0.7 s instead of every 0.1 s and one epoch per stage, so that the
+whole job fits in 3 minutes; ``cdstraj_jax.demo.demo_config`` says why each choice.
 """
 
 from cdstraj_jax.config import Config

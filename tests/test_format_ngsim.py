@@ -418,10 +418,10 @@ def test_location_without_global_time(tmp_path):
 
 
 def _bundled():
-    from cdstraj_jax.data.bundled import bundled_tracks_path
+    from cdstraj_jax.data.bundled import SUMO_HIGHWAY, bundled_tracks_path
     from cdstraj_jax.data.schema import read_tracks
 
-    return read_tracks(bundled_tracks_path())
+    return read_tracks(bundled_tracks_path(SUMO_HIGHWAY))
 
 
 def test_write_ngsim_round_trips_through_the_reader(tmp_path):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cdstraj_jax.data import simulate as sim
-from cdstraj_jax.data.bundled import SUMO_HIGHWAY, bundled_tracks_path
+from cdstraj_jax.data.bundled import BUNDLED, SUMO_CONGESTED, SUMO_HIGHWAY, bundled_tracks_path
 from cdstraj_jax.data.formats import sumo as sumo_reader
 from cdstraj_jax.data.schema import read_tracks, summarize_tracks
 from cdstraj_jax.errors import InputError
@@ -184,23 +184,26 @@ def test_network_and_routes_xml_are_plain_and_parameterised():
 # ---- the bundled track table (no SUMO needed)
 
 
-def _readme_numbers() -> dict:
+def _readme_numbers(name: str) -> dict:
+    """The counts the bundled README states for ``name`` (its own ``# `name` `` section)."""
     readme = (Path(bundled_tracks_path()).parent / "README.md").read_text()
+    sections = re.split(r"^# `([\w.]+)`\s*$", readme, flags=re.M)
+    section = dict(zip(sections[1::2], sections[2::2], strict=True))[name]
     found = {}
     for key in ("rows", "agents", "scenes", "lane changes"):
-        m = re.search(rf"\|\s*{key}\s*\|\s*([\d,]+)\s*\|", readme)
-        assert m, f"README.md has no '| {key} | N |' row"
+        m = re.search(rf"\|\s*{key}\s*\|\s*([\d,]+)\s*\|", section)
+        assert m, f"README.md's {name} section has no '| {key} | N |' row"
         found[key] = int(m.group(1).replace(",", ""))
     return found
 
 
-def test_bundled_tracks_read_and_match_readme():
-    path = bundled_tracks_path()
-    assert path.name == SUMO_HIGHWAY
-    assert path.stat().st_size < 5 * 2**20
+@pytest.mark.parametrize("name", BUNDLED)
+def test_bundled_tracks_read_and_match_readme(name):
+    path = bundled_tracks_path(name)
+    assert path.name == name
     table = read_tracks(path)
     summary = summarize_tracks(table)
-    documented = _readme_numbers()
+    documented = _readme_numbers(name)
     assert summary["rows"] == documented["rows"]
     assert summary["agents"] == documented["agents"]
     assert summary["scenes"] == documented["scenes"]
@@ -212,6 +215,20 @@ def test_bundled_tracks_read_and_match_readme():
     # 10 Hz, with enough track length for 3 s history + 5 s future windows.
     assert np.allclose(np.diff(np.unique(table.column("t").to_numpy()))[:5], 0.1)
     assert summary["duration_s"]["max_per_agent_s"] >= 8.0
+
+
+def test_bundled_tables_fit_the_package_budget_and_the_demo_gets_the_congested_one():
+    sizes = [bundled_tracks_path(name).stat().st_size for name in BUNDLED]
+    assert sum(sizes) < 5 * 2**20  # the package's data budget
+    assert bundled_tracks_path() == bundled_tracks_path(SUMO_CONGESTED)
+    congested = summarize_tracks(read_tracks(bundled_tracks_path(SUMO_CONGESTED)))
+    highway = summarize_tracks(read_tracks(bundled_tracks_path(SUMO_HIGHWAY)))
+    # what the demo needs from it: denser traffic with more lane changes per agent
+    assert congested["lane_changes"] / congested["agents"] > (
+        highway["lane_changes"] / highway["agents"]
+    )
+    with pytest.raises(ValueError, match="no bundled track table"):
+        bundled_tracks_path("ngsim.parquet")
 
 
 @needs_sumo

@@ -63,12 +63,13 @@ def prepare_sumo(out: Path, cfg, tracks: str | None = None, t0_stride: int | Non
     """Windows the pre-training tracks with ``cfg``'s windowing (hashed scene split).
 
     Args:
-        tracks: a SUMO track table (``cdstraj simulate``); ``None``: the bundled one.
+        tracks: a SUMO track table (``cdstraj simulate``); ``None``: the bundled free-flow highway
+            (``sumo_highway.parquet``).
         t0_stride: the windows' ``t0`` stride (``None``: the config's). Simulated scenes
             give far more windows than a CommonRoad scene, so a coarser stride keeps the
             pre-training to a few hundred steps without dropping scenes.
     """
-    from cdstraj_jax.data.bundled import bundled_tracks_path
+    from cdstraj_jax.data.bundled import SUMO_HIGHWAY, bundled_tracks_path
     from cdstraj_jax.data.pipeline import make_windows
 
     samples = out / "sumo-samples"
@@ -78,5 +79,5 @@ def prepare_sumo(out: Path, cfg, tracks: str | None = None, t0_stride: int | Non
         data = dataclasses.replace(cfg.data, split_scenes=None)
         if t0_stride is not None:
             data = dataclasses.replace(data, t0_stride=t0_stride, eval_t0_stride=t0_stride)
-        make_windows(bundled_tracks_path() if tracks is None else tracks, samples, data)
+        make_windows(bundled_tracks_path(SUMO_HIGHWAY) if tracks is None else tracks, samples, data)
     return samples
