@@ -1,5 +1,5 @@
-"""Only the architecture is static in training: another seed, diffusion schedule, learning rate
-or loss weight reuses the compiled train step (issue #31, "Done when")."""
+"""Only the architecture is static in training: both stages, another seed, diffusion schedule,
+learning rate or loss weight reuse the compiled train step (issue #31, "Done when")."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ def test_a_second_seed_schedule_or_learning_rate_reuses_the_compiled_step(tmp_pa
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     first = out["seed0"]
-    assert first["traces"] == 2 and first["compile_s"] > 0  # the mse and the nll step
+    assert first["traces"] == 1 and first["compile_s"] > 0  # one step for both stages
     for name in ("seed1", "schedule", "optimizer"):
         again = out[name]
         assert again["traces"] == 0, (name, out)

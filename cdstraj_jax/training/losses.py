@@ -192,6 +192,35 @@ def neighbour_mse(outputs, nbr_fut, nbr_fut_mask, sample_mask, scale_m: float = 
     return masked_mse(outputs.nbr_pred / scale_m, jnp.asarray(nbr_fut) / scale_m, mask)
 
 
+def _targets(batch: dict):
+    """``(fut, fut_mask, sample_mask, lat, lon)`` of a batch (``sample_mask``: all if absent)."""
+    fut = jnp.asarray(batch["fut"], jnp.float32)
+    fut_mask = jnp.asarray(batch["fut_mask"], bool)
+    sm = batch.get("sample_mask")
+    sample_mask = jnp.ones(fut.shape[0], bool) if sm is None else jnp.asarray(sm, bool)
+    return fut, fut_mask, sample_mask, batch["lat_maneuver"], batch["lon_maneuver"]
+
+
+def stage_trajectory_loss(nll_stage: jax.Array, outputs, batch: dict) -> jax.Array:
+    """The training stage's trajectory loss with the stage traced: the true maneuver's mode's
+    NLL (nats per point) where ``nll_stage``, else its MSE (m²).
+
+    ``lax.cond`` runs, and differentiates, only the stage's branch: the other term's gradient
+    never enters the step, so an MSE-stage NLL of a near-zero σ cannot turn it into 0 · ∞.
+
+    Args:
+        nll_stage: ``[]`` bool, traced.
+        outputs, batch: as for :func:`loss_terms`.
+    """
+    fut, fut_mask, sample_mask, lat, lon = _targets(batch)
+    return jax.lax.cond(
+        nll_stage,
+        lambda o: true_mode_nll(o, fut, fut_mask, sample_mask, lat, lon),
+        lambda o: true_mode_mse(o, fut, fut_mask, sample_mask, lat, lon),
+        outputs,
+    )
+
+
 def loss_terms(outputs, batch: dict) -> dict[str, jax.Array]:
     """Every scalar training term (unweighted), each a masked mean over the batch.
 
@@ -208,11 +237,7 @@ def loss_terms(outputs, batch: dict) -> dict[str, jax.Array]:
         ``mse`` (true mode, m²); where the network has them: ``maneuver_ce`` (nats),
         ``eps`` (ε-loss), ``nbr_mse`` (``Ω``'s neighbour futures, m²).
     """
-    fut = jnp.asarray(batch["fut"], jnp.float32)
-    fut_mask = jnp.asarray(batch["fut_mask"], bool)
-    sm = batch.get("sample_mask")
-    sample_mask = jnp.ones(fut.shape[0], bool) if sm is None else jnp.asarray(sm, bool)
-    lat, lon = batch["lat_maneuver"], batch["lon_maneuver"]
+    fut, fut_mask, sample_mask, lat, lon = _targets(batch)
     terms = {
         "nll": true_mode_nll(outputs, fut, fut_mask, sample_mask, lat, lon),
         "nll_mixture": mixture_nll(outputs, fut, fut_mask, sample_mask),

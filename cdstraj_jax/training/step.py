@@ -1,13 +1,14 @@
 """The train step: its traced hyperparameters, the optimizer, the staged loss, one jitted step.
 
 What a compiled train step depends on is structure only: the architecture (static in
-:class:`~cdstraj_jax.models.cdstraj.Params`), the batch shapes, the stage (``"mse"`` or
-``"nll"``: another objective), ``diffusion.train_units`` (a shape), the sampler's structure,
-whether an average is kept (``TrainState.ema``), the kind of learning-rate schedule (it shapes
-the optimizer state) and the mesh. Every number (the learning-rate schedule's parameters,
-weight decay, the clip norm, the loss weights, the EMA decay, the diffusion schedule's arrays,
-DDIM's η) is a leaf of :class:`Hyperparams`, a traced argument of the step. The jitted step is
-cached on ``(stage, devices)`` alone, so runs of another seed, learning rate, loss weight or
+:class:`~cdstraj_jax.models.cdstraj.Params`), the batch shapes, ``diffusion.train_units`` (a
+shape), the sampler's structure, whether an average is kept (``TrainState.ema``), the kind of
+learning-rate schedule (it shapes the optimizer state) and the mesh. Every number (the
+learning-rate schedule's parameters, weight decay, the clip norm, the loss weights, the EMA
+decay, the diffusion schedule's arrays, DDIM's η) is a leaf of :class:`Hyperparams`, a traced
+argument of the step, and so is the stage (``"mse"`` or ``"nll"``: a traced flag that picks
+the trajectory loss with ``lax.cond``), so one compilation trains both stages. The jitted step
+is cached on the devices alone, so runs of another seed, learning rate, loss weight or
 diffusion schedule in one process reuse its compilation::
 
     hp = hyperparams(cfg, total_steps)
@@ -178,8 +179,9 @@ def stage_of_epoch(cfg: Config, epoch: int) -> str:
     return "mse" if epoch < cfg.train.mse_epochs else "nll"
 
 
-def make_loss_fn(weights, stage: str):
-    """``loss_fn(outputs, batch) -> (loss, parts)`` for a stage (``"mse"`` or ``"nll"``).
+def make_loss_fn(weights, stage):
+    """``loss_fn(outputs, batch) -> (loss, parts)`` for a stage (``"mse"`` or ``"nll"``, or a
+    traced ``[]`` bool, true for NLL: :func:`~cdstraj_jax.training.losses.stage_trajectory_loss`).
 
     ``loss = w_traj · (MSE | NLL of the true maneuver's mode) + w_maneuver · CE(lat, lon)
     + w_eps · ε-loss + w_nbr · MSE(Ω's neighbour futures)``; every term a masked mean.
@@ -187,15 +189,18 @@ def make_loss_fn(weights, stage: str):
     Args:
         weights: where the four weights are read: a :class:`Hyperparams` (traced) or a
             :class:`~cdstraj_jax.config.Config` (its ``train`` section).
-        stage: a :data:`STAGES` entry.
+        stage: a :data:`STAGES` entry, or the traced flag.
     """
-    if stage not in STAGES:
+    if isinstance(stage, str) and stage not in STAGES:
         raise ValueError(stage)
     w = weights.train if isinstance(weights, Config) else weights
 
     def loss_fn(out: model.Outputs, batch: dict):
         parts = losses.loss_terms(out, batch)
-        traj = parts["mse"] if stage == "mse" else parts["nll"]
+        if isinstance(stage, str):
+            traj = parts["mse"] if stage == "mse" else parts["nll"]
+        else:
+            traj = losses.stage_trajectory_loss(stage, out, batch)
         total = w.traj_weight * traj
         if "maneuver_ce" in parts:
             total = total + w.maneuver_weight * parts["maneuver_ce"]
@@ -220,10 +225,11 @@ def step(
     base_key: jax.Array,
     hp: Hyperparams,
     *,
-    stage: str,
+    stage,
     opt: optax.GradientTransformation | None = None,
 ):
-    """One optimizer step of ``stage``: ``(state, metrics)``, pure.
+    """One optimizer step of ``stage`` (a :data:`STAGES` entry, or a traced ``[]`` bool, true
+    for NLL): ``(state, metrics)``, pure.
 
     The step's key is ``fold_in(base_key, state.step)``. An update is accepted only if the
     loss, the gradient and every new parameter are finite; otherwise the state stays as it
@@ -265,17 +271,20 @@ def step(
     return new, metrics
 
 
+def _staged(state, batch, base_key, hp, nll_stage):
+    return step(state, batch, base_key, hp, stage=nll_stage)
+
+
 @functools.lru_cache(maxsize=16)
-def _jitted(stage: str, devices: tuple | None):
-    fn = functools.partial(step, stage=stage)
+def _jitted(devices: tuple | None):
     if devices is None:
-        return jax.jit(fn, donate_argnums=0)
+        return jax.jit(_staged, donate_argnums=0)
     mesh = make_mesh(devices)
     replicated = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
     return jax.jit(
-        fn,
-        in_shardings=(replicated, data, replicated, replicated),
+        _staged,
+        in_shardings=(replicated, data, replicated, replicated, replicated),
         out_shardings=(replicated, replicated),
         donate_argnums=0,
     )
@@ -283,14 +292,21 @@ def _jitted(stage: str, devices: tuple | None):
 
 def train_step(stage: str, mesh: Mesh | None = None):
     """The jitted :func:`step` ``(state, batch, base_key, hp) -> (state, metrics)`` of
-    ``stage``, one per ``(stage, mesh devices)`` in a process.
+    ``stage``. Both stages run one compiled program, one per mesh in a process: the stage
+    is a traced argument.
 
     With a mesh the batch is split over its ``data`` axis and the state and ``hp``
     replicated (GSPMD inserts the gradient all-reduce); the state is donated.
     """
     if stage not in STAGES:
         raise ValueError(stage)
-    return _jitted(stage, None if mesh is None else tuple(mesh.devices.flat))
+    fn = _jitted(None if mesh is None else tuple(mesh.devices.flat))
+    nll_stage = np.bool_(stage == "nll")
+
+    def staged(state: TrainState, batch: dict, base_key: jax.Array, hp: Hyperparams):
+        return fn(state, batch, base_key, hp, nll_stage)
+
+    return staged
 
 
 def compiled_steps(cfg: Config, total_steps: int, devices: tuple) -> tuple:
