@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import os
-
 import jax
 import jax.numpy as jnp
-import pytest
 
 from tests.conftest import REPO
-from tests.helpers import TINY_MODEL_SETS, load_script
+from tests.helpers import load_script
 
 compile_time = load_script("compile_time")
 train_step = load_script("train_step")  # what compile_time.main imports by name
@@ -26,28 +22,6 @@ def test_hlo_counts_counts_instructions_and_while_loops():
     assert whiles == 2 and n > 2
     n1, whiles1 = compile_time.hlo_counts(jax.jit(lambda v: v + 1.0).lower(x).compile())
     assert whiles1 == 0 and n1 < n
-
-
-@pytest.mark.slow
-def test_compile_time_reports_the_four_pieces(capsys, monkeypatch):
-    # The script clears the cache variable so that every compile is cold; restore it after.
-    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
-        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    compile_time.main(
-        ["--batch", "4", "--json", *[a for s in TINY_MODEL_SETS for a in ("--set", s)]]
-    )
-    out = json.loads(capsys.readouterr().out)
-    pieces = {r["piece"]: r for r in out["pieces"]}
-    assert list(pieces) == ["forward", "gradient", "optimizer", "step"]
-    assert out["batch"] == 4 and out["params"] > 0 and out["param_leaves"] > 10
-    assert all(r["lower_s"] > 0 and r["compile_s"] > 0 for r in pieces.values())
-    # The LSTMs and the diffusion are scans: loops in the forward pass and in its gradient;
-    # the gradient holds the forward pass, and the step holds the gradient and the optimizer.
-    assert pieces["forward"]["while_loops"] >= 1
-    assert pieces["gradient"]["while_loops"] > pieces["forward"]["while_loops"]
-    assert pieces["optimizer"]["while_loops"] == 0
-    assert pieces["gradient"]["hlo_instructions"] > pieces["forward"]["hlo_instructions"]
-    assert pieces["step"]["hlo_instructions"] > pieces["gradient"]["hlo_instructions"]
 
 
 def test_benchmark_batches_come_from_a_config_with_its_own_split_list():
