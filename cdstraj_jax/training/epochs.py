@@ -103,7 +103,7 @@ class Session:
     start_batch: int = 0
     log: MetricsLog | NoLog = dataclasses.field(default_factory=NoLog)
     bar: Progress | NoProgress = dataclasses.field(default_factory=NoProgress)
-    compiled: set = dataclasses.field(default_factory=set)  # the stages whose step has run
+    compiled: set = dataclasses.field(default_factory=set)  # non-empty once the step has run
 
     @property
     def epochs(self) -> int:
@@ -156,7 +156,7 @@ class Session:
         pending = None  # a periodic checkpoint waiting for its loss to be finite
         try:
             for b, batch in feed:
-                first = stage not in self.compiled
+                first = not self.compiled  # one program trains both stages
                 if first:
                     self.bar.compiling(stage)
                 self.state, metrics = self.steps[stage](self.state, batch, base_key)

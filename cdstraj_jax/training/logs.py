@@ -73,8 +73,8 @@ class StepRecords:
 
 
 class Progress:
-    """The progress bar of the steps (tqdm on stderr); a stage's first step, which compiles
-    it, is shown as compiling and left out of the rate and the ETA."""
+    """The progress bar of the steps (tqdm on stderr); the run's first step, which compiles
+    the step of both stages, is shown as compiling and left out of the rate and the ETA."""
 
     def __init__(self, total: int, initial: int):
         from tqdm import tqdm
@@ -82,7 +82,7 @@ class Progress:
         self.bar = tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
 
     def compiling(self, stage: str) -> None:
-        self.bar.set_description(f"compiling the {stage} step")
+        self.bar.set_description(f"compiling the train step ({stage} stage)")
 
     def compiled(self, stage: str) -> None:
         self.bar.unpause()
