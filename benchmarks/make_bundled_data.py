@@ -33,21 +33,16 @@ from cdstraj_jax.data.schema import (
     summarize_tracks,
     validate_tracks,
 )
+from cdstraj_jax.data.sim_scenario import load_sim_config
 from cdstraj_jax.data.simulate import SimConfig, read_simulation, simulate, sumo_version
 from cdstraj_jax.io import atomic_path
 
 SEEDS = tuple(range(10))
 CONFIG = SimConfig(duration_s=30.0, warmup_s=90.0)
 # configs/sumo_us101.py's congested merge (72 km/h limit, demand above the merge's capacity,
-# a 100 m acceleration lane), recorded for 60 s after the queues have formed.
-CONGESTED = SimConfig(
-    name="sumo_us101",
-    duration_s=60.0,
-    warmup_s=300.0,
-    speed_limit_m_s=20.0,
-    main_flow_veh_h=6000.0,
-    on_ramp_flow_veh_h=2400.0,
-    accel_lane_m=100.0,
+# a 100 m acceleration lane), recorded for 60 s after its warm-up, when the queues have formed.
+CONGESTED = load_sim_config(
+    Path(__file__).resolve().parents[1] / "configs" / "sumo_us101.py", duration_s=60.0
 )
 DATASETS = {"congested": (SUMO_CONGESTED, CONGESTED), "highway": (SUMO_HIGHWAY, CONFIG)}
 X_RANGE_M = (450.0, 1050.0)  # the on-ramp's last 150 m, the acceleration lane, the merge
