@@ -185,12 +185,11 @@ def plot_scene(
     lo, hi = ax.get_ylim()
     lo, hi = min(lo, -6.0), max(hi, 6.0)
     ax.set_ylim(lo, hi)
-    # the lanes are context: drawn within the limits the trajectories set, never widening them
-    xlim = ax.get_xlim()
+    # the lanes are context: drawn within the limits the trajectories set (both fixed now),
+    # never widening them
+    ax.set_xlim(ax.get_xlim())
     for line in lanes or ():
         ax.plot(*np.asarray(line).T, color="0.7", lw=0.8, ls="-.", label=once("lane lines"))
-    ax.set_xlim(xlim)
-    ax.set_ylim(lo, hi)
     ax.set_ylabel("y, left (m; stretched)")
     ax.grid(alpha=0.3)
     # beside the axes, so that no layer hides under it

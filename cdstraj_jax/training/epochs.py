@@ -103,7 +103,7 @@ class Session:
     start_batch: int = 0
     log: MetricsLog | NoLog = dataclasses.field(default_factory=NoLog)
     bar: Progress | NoProgress = dataclasses.field(default_factory=NoProgress)
-    compiled: set = dataclasses.field(default_factory=set)  # non-empty once the step has run
+    compiled: bool = False  # the step has run once (one program trains both stages)
 
     @property
     def epochs(self) -> int:
@@ -156,14 +156,14 @@ class Session:
         pending = None  # a periodic checkpoint waiting for its loss to be finite
         try:
             for b, batch in feed:
-                first = not self.compiled  # one program trains both stages
+                first = not self.compiled
                 if first:
                     self.bar.compiling(stage)
                 self.state, metrics = self.steps[stage](self.state, batch, base_key)
                 self.step += 1
                 loss = float(metrics["loss"])
                 if first:  # the compile is not training time: the rate and ETA leave it out
-                    self.compiled.add(stage)
+                    self.compiled = True
                     self.bar.compiled(stage)
                 gnorm = float(metrics["grad_norm"])
                 if not (bool(metrics["finite"]) and math.isfinite(gnorm)):
