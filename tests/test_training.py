@@ -170,7 +170,7 @@ def steps_per_epoch_of(samples):
 
 SHARDED = textwrap.dedent(
     """
-    import os, sys, json
+    import os, sys
     flags = os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=2"
     import jax, numpy as np
@@ -179,34 +179,38 @@ SHARDED = textwrap.dedent(
     from cdstraj_jax.training import loop
     from tests.helpers import CFG
     assert len(jax.devices()) == 2
-    ds = SampleDataset({samples!r})
-    _, batch = next(loop.train_batch(ds, CFG, 0))
-    key = jax.random.key(3)
-    out = {{}}
-    for name, devices in (("one", jax.devices()[:1]), ("two", jax.devices())):
-        opt, mesh, steps = loop.compiled_steps(CFG, 10, tuple(devices))
-        state = loop.init_state(CFG, opt)
-        new, metrics = steps["nll"](state, loop._device_batch(batch, mesh), key)
-        out[name] = (float(metrics["loss"]), jax.tree.map(np.asarray, new.params.state))
-        if name == "two":
-            assert len(metrics["loss"].sharding.device_set) == 2
-    assert abs(out["one"][0] - out["two"][0]) < 1e-5 * max(1.0, abs(out["one"][0])), out
-    diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.abs(a - b).max()),
-                                         out["one"][1], out["two"][1]))
-    assert max(diffs) < 1e-5, max(diffs)
-    print(json.dumps({{"loss": out["one"][0], "max_param_diff": max(diffs)}}))
+    _, batch = next(loop.train_batch(SampleDataset({samples!r}), CFG, 0))
+    opt, mesh, steps = loop.compiled_steps(CFG, 10, tuple(jax.devices()))
+    new, metrics = steps["nll"](loop.init_state(CFG, opt), loop._device_batch(batch, mesh),
+                                jax.random.key(3))
+    assert len(metrics["loss"].sharding.device_set) == 2
+    leaves = jax.tree.leaves(jax.tree.map(np.asarray, new.params.state))
+    np.savez({out!r}, loss=np.asarray(metrics["loss"]), *leaves)
     """
 )
 
 
-def test_sharded_step_matches_single_device(samples):
-    code = SHARDED.format(repo=REPO, samples=samples)
+def test_sharded_step_matches_single_device(tmp_path, samples):
+    """The step on two host devices (a subprocess, since the device count is fixed when JAX
+    starts) against the same step on this process's one device: the same loss and update."""
+    out = tmp_path / "two.npz"
+    code = SHARDED.format(repo=REPO, samples=samples, out=str(out))
     res = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=600
     )
     assert res.returncode == 0, res.stderr[-3000:]
-    result = json.loads(res.stdout.strip().splitlines()[-1])
-    assert np.isfinite(result["loss"])
+    _, batch = next(loop.train_batch(SampleDataset(samples), CFG, 0))
+    opt, mesh, steps = loop.compiled_steps(CFG, 10, tuple(jax.devices()[:1]))
+    new, metrics = steps["nll"](
+        loop.init_state(CFG, opt), loop._device_batch(batch, mesh), jax.random.key(3)
+    )
+    two = np.load(out)
+    one = jax.tree.leaves(jax.tree.map(np.asarray, new.params.state))
+    assert np.isfinite(float(metrics["loss"]))
+    np.testing.assert_allclose(two["loss"], metrics["loss"], rtol=1e-5, atol=1e-5)
+    assert len(two.files) == len(one) + 1
+    for i, leaf in enumerate(one):
+        np.testing.assert_allclose(two[f"arr_{i}"], leaf, rtol=0, atol=1e-5)
 
 
 @pytest.mark.slow
