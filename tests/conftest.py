@@ -40,6 +40,27 @@ _LEVEL0 = "--xla_backend_optimization_level=0"
 if _LEVEL0 not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_LEVEL0}"
 
+# The slowest files (each 30-180 s of a worker's time, most of it compiling), longest first.
+# xdist hands the two workers whole files in collection order (``--dist loadfile`` with
+# ``--no-loadscope-reorder``, in addopts), so starting with these lets the many short files
+# fill in around them and the workers finish together; in xdist's own order (most tests
+# first) the long files with few tests came last and one worker idled for minutes.
+SLOWEST_FIRST = (
+    "test_training.py",
+    "test_evaluation_run.py",
+    "test_models.py",
+    "test_distributed.py",
+    "test_crossval.py",
+    "test_diffusion_sampling.py",
+    "test_train_compiles.py",
+    "test_ensemble.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture(scope="session")
 def commonroad_ngsim() -> Path:

@@ -135,7 +135,7 @@ CFG = dataclasses.replace(
         nll_epochs=1,
         warmup_steps=2,
         log_every_steps=1,
-        checkpoint_every_steps=3,
+        checkpoint_every_steps=10_000,
         val_num_units=2,
         mirror_prob=0.5,
     ),
