@@ -10,6 +10,13 @@ One module, :class:`GatedAttention`, implements the attention block the paper us
   sigmoid (a GLU);
 * the residual and layer norm of STDAN's "add & norm": ``out = LayerNorm(q + G)``.
 
+With one query (the spatial encoder's target at each step, the confidence fusion's target),
+the key and value projections are absorbed into the query rather than applied to every key:
+``Q_h · K_h,k = (W_K,hᵀ Q_h) · kv_k + Q_h · b_K,h`` and ``Υ_h = W_V,hᵀ (Σ_k w_hk kv_k) +
+b_V,h Σ_k w_hk``, the same function with ``heads · kv_dim`` multiply-adds per key instead of
+``2 · kv_dim · heads · d_h`` (the spatial encoder attends over every neighbour slot at every
+history step, so its key projections were the largest matmuls of the train step).
+
 Masking: a key with ``mask == False`` gets a logit of ``-1e30`` (finite, so no NaN reaches the
 softmax or its gradient), and a query row with no valid key gets ``G = 0`` exactly (a
 ``where``, not a multiplication), so ``out = LayerNorm(q)``: a target without neighbours is
@@ -79,12 +86,26 @@ class GatedAttention(nnx.Module):
         """
         h, d = self.num_heads, self.head_dim
         split = lambda x: x.reshape(*x.shape[:-1], h, d)  # noqa: E731
-        qh, kh, vh = split(self.q(q)), split(self.k(kv)), split(self.v(kv))
-        logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh) / jnp.sqrt(jnp.float32(d))
+        qh = split(self.q(q))
         m = mask[..., None, :, :]
-        logits = jnp.where(m, logits, NEG_INF)
+        one_query = q.shape[-2] == 1
+        if one_query:  # the projections absorbed into the query (module docstring)
+            wk, bk = self.k.kernel[...].reshape(-1, h, d), self.k.bias[...].reshape(h, d)
+            qk = jnp.einsum("...qhd,chd->...qhc", qh, wk)  # [..., 1, h, kv_dim]
+            logits = jnp.einsum("...qhc,...kc->...hqk", qk, kv)
+            logits = logits + jnp.einsum("...qhd,hd->...hq", qh, bk)[..., None]
+        else:
+            kh = split(self.k(kv))
+            logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh)
+        logits = jnp.where(m, logits / jnp.sqrt(jnp.float32(d)), NEG_INF)
         w = jnp.where(m, jax.nn.softmax(logits, axis=-1), 0.0)
-        ups = jnp.einsum("...hqk,...khd->...qhd", w, vh)
+        if one_query:
+            wv, bv = self.v.kernel[...].reshape(-1, h, d), self.v.bias[...].reshape(h, d)
+            pooled = jnp.einsum("...hqk,...kc->...qhc", w, kv)  # Σ_k w kv: [..., 1, h, kv_dim]
+            ups = jnp.einsum("...qhc,chd->...qhd", pooled, wv)
+            ups = ups + jnp.swapaxes(w.sum(-1), -1, -2)[..., None] * bv
+        else:
+            ups = jnp.einsum("...hqk,...khd->...qhd", w, split(self.v(kv)))
         ups = ups.reshape(*ups.shape[:-2], h * d)
         any_valid = jnp.any(mask, axis=-1, keepdims=True)
         return jnp.where(any_valid, self.gate(ups), 0.0), w
