@@ -27,7 +27,9 @@ Usage::
 
 ``--data`` is a sample directory (``cdstraj windows``); without it, the bundled SUMO scenes.
 ``--impls jax`` times this project alone (torch is optional; without it only the JAX lines are
-printed, and one ``{"skipped": ...}`` line).
+printed, and one ``{"skipped": ...}`` line). ``--devices 2`` runs the JAX train cases on two
+XLA host devices, data-parallel as ``cdstraj train`` runs there (the JSON's ``devices``), with
+the peak the faster of one matmul and one per device at once.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from denoise import timed  # noqa: E402
+from denoise import configure_host_devices, make_peak, timed  # noqa: E402
 from train_step import benchmark_config, bundled_samples, config_sampler  # noqa: E402
 
 from cdstraj_jax.data.dataset import SampleDataset  # noqa: E402
@@ -155,31 +157,23 @@ def executed_trips(cfg, batch: dict, num_units: int) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def make_jax_peak(n: int = 2048):
-    a = jax.numpy.asarray(np.random.default_rng(0).standard_normal((n, n), np.float32))
-    b = jax.numpy.asarray(np.random.default_rng(1).standard_normal((n, n), np.float32))
-    f = jax.jit(jax.numpy.matmul)
-    f(a, b).block_until_ready()
-
-    def once() -> float:
-        t0 = time.perf_counter()
-        f(a, b).block_until_ready()
-        return time.perf_counter() - t0
-
-    return once, 2 * n**3
-
-
 class JaxRunner:
     """This project's train step or ``predict`` for one case, compiled and ready to time."""
 
-    def __init__(self, cfg, state, case: str, batch: dict):
+    def __init__(self, cfg, state, case: str, batch: dict, devices: int = 1):
         self.case = parse_case(case)
         self.key = jax.random.key(0)
         self.calls = 0
+        self.devices = devices if self.case["kind"] == "train" else 1
         if self.case["kind"] == "train":
-            _, mesh, steps = loop.compiled_steps(cfg, 1000, (jax.devices()[0],))
+            # On several host devices the step is the data-parallel one `cdstraj train` runs
+            # there: the batch split over the mesh, the state replicated.
+            _, mesh, steps = loop.compiled_steps(cfg, 1000, tuple(jax.devices()[: self.devices]))
             self.step = steps["nll"]
             self.state = jax.tree.map(lambda x: x.copy(), state)  # donated by every step
+            if mesh is not None:
+                replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+                self.state = jax.device_put(self.state, replicated)
             self.batch = loop._device_batch(batch, mesh)
             trips = executed_trips(cfg, batch, cfg.diffusion.train_units)
             self.gflop = count_flops(self.step, self.state, self.batch, self.key, trips=trips)
@@ -342,7 +336,9 @@ def run(args) -> list[dict]:
             peer.close()
             peer, torch_impls = None, []
             impls = [i for i in impls if i == "jax"]
-    jax_peak, jax_peak_flop = make_jax_peak()
+    # One 2-thread matmul, and with several host devices one matmul on each at once: the
+    # faster is the peak (as in denoise.py).
+    jax_peaks = [make_peak(devices=d) for d in sorted({1, args.devices})]
     meta = {
         "config": cfg.name,
         "params": model.param_count(state.params),
@@ -357,8 +353,9 @@ def run(args) -> list[dict]:
             long = c.get("steps", 0) >= 100 and c["batch"] >= 256  # minutes a call for torch
             prepared = {}
             if "jax" in impls:
-                r = JaxRunner(cfg, state, case, batches[case])
+                r = JaxRunner(cfg, state, case, batches[case], args.devices)
                 prepared["jax"] = (r.once, r.compile_seconds, r.gflop, os.getpid())
+                jax_devices = r.devices
             eager_gflop = None
             for impl in torch_impls:
                 rep = peer.ask(cmd="prepare", impl=impl, case=case, warmup_calls=1 if long else 2)
@@ -383,11 +380,10 @@ def run(args) -> list[dict]:
             repeats = args.repeats_long if long else args.repeats
             for _ in range(repeats):
                 if "jax" in prepared:
-                    peaks["jax"].append(
-                        jax_peak_flop
-                        / timed(jax_peak, os.getpid(), args.max_foreign, args.tries)
-                        / 1e9
-                    )
+                    peaks["jax"] += [
+                        flop / timed(once, os.getpid(), args.max_foreign, args.tries) / 1e9
+                        for once, flop in jax_peaks
+                    ]
                 if peer is not None:
                     peaks["torch"].append(peer.ask(cmd="peak")["gflop_per_s"])
                 for impl, (once, _, _, pid) in prepared.items():
@@ -395,6 +391,8 @@ def run(args) -> list[dict]:
             for impl, (_, compile_s, gflop, _) in prepared.items():
                 lib_peaks = peaks["jax" if impl == "jax" else "torch"]
                 res = record(impl, case, times[impl], compile_s, gflop, lib_peaks, c["batch"], meta)
+                if impl == "jax":
+                    res["devices"] = jax_devices
                 results.append(res)
                 _print(res, args.json)
             if peer is not None:
@@ -451,12 +449,20 @@ def parse_args(argv=None):
         help="redo a run (>= 50 ms) while other processes use more than this CPU share (0.03)",
     )
     p.add_argument("--tries", type=int, default=8, help="runs at most, per timed run (8)")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=1,
+        help="XLA host devices for the JAX train cases (1): with 2, the data-parallel step "
+        "`cdstraj train` runs under XLA_FLAGS=--xla_force_host_platform_device_count=2",
+    )
     p.add_argument("--json", action="store_true", help="one JSON line per implementation and case")
     return p.parse_args(argv)
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    configure_host_devices(args.devices)  # before JAX starts its backend
     for res in run(args):
         if "skipped" in res:
             print(json.dumps(res) if args.json else res["skipped"], flush=True)
