@@ -460,3 +460,71 @@ def test_prediction_reaches_the_loss_and_the_sampler(tiny_params, batch):
     bad = dataclasses.replace(TINY, diffusion=dataclasses.replace(TINY.diffusion, prediction="mu"))
     with pytest.raises(InputError, match="diffusion.prediction 'mu' is not one of"):
         models.init(jax.random.key(0), bad)
+
+
+def test_gaussian_params_increments_sum_along_the_future():
+    """``μ_t = base_t + (s / F) Σ_{τ ≤ t} z_τ`` with increments, ``base_t + s z_t`` without;
+    the deviations and correlation do not depend on it."""
+    rng = np.random.default_rng(0)
+    raw = rng.normal(size=(2, 3, 4, 5)).astype(np.float32)  # [batch, modes, F = 4, 5]
+    base = rng.normal(size=(2, 1, 4, 2)).astype(np.float32)
+    mu, sigma, rho = models.gaussian_params(jnp.asarray(raw), jnp.asarray(base), 10.0)
+    mu_i, sigma_i, rho_i = models.gaussian_params(
+        jnp.asarray(raw), jnp.asarray(base), 10.0, increments=True
+    )
+    chex.assert_trees_all_close(mu, base + 10.0 * raw[..., :2], rtol=1e-6, atol=1e-5)
+    expected = base + 10.0 / 4 * np.cumsum(raw[..., :2].astype(np.float64), axis=-2)
+    chex.assert_trees_all_close(mu_i, expected.astype(np.float32), rtol=1e-6, atol=1e-5)
+    chex.assert_trees_all_close((sigma_i, rho_i), (sigma, rho), rtol=0, atol=0)
+    # the first frame's offset is a 1/F share of the plain one: a residual grows from zero
+    chex.assert_trees_all_close(
+        mu_i[..., 0, :] - base[..., 0, :], (mu - base)[..., 0, :] / 4, rtol=1e-5, atol=1e-5
+    )
+
+
+def test_residual_increments_reach_the_network(tiny_params, batch):
+    """The same weights under ``model.residual_increments``: the modes' means are the CV base
+    plus the running sum of the plain network's offsets over ``F``; nothing else changes."""
+    cfg = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, residual_increments=True))
+    params = dataclasses.replace(tiny_params, arch=models.architecture(cfg))
+    key = jax.random.key(3)
+    plain, inc = run(tiny_params, batch, key), run(params, batch, key)
+    mask = np.asarray(batch["hist_mask"], bool)
+    hist = np.where(mask[..., None], batch["hist"], 0.0).astype(np.float32)
+    base = np.asarray(
+        models.constant_velocity(hist, mask, 25, TINY.model.cv_lookback_frames), np.float64
+    )[:, None]
+    offset = np.asarray(plain.mu, np.float64) - base
+    expected = base + np.cumsum(offset, axis=-2) / offset.shape[-2]
+    chex.assert_trees_all_close(np.asarray(inc.mu), expected.astype(np.float32), atol=1e-4)
+    chex.assert_trees_all_close(
+        (inc.sigma, inc.rho, inc.mode_log_probs, inc.nbr_pred),
+        (plain.sigma, plain.rho, plain.mode_log_probs, plain.nbr_pred),
+        rtol=1e-6,
+        atol=1e-6,
+    )
+
+
+def test_omega_is_the_deepsets_map_of_its_docstring():
+    """``Ŷ = ρ(mean_k φ(unit_k))`` with φ applied to every unit (float64 reference), though
+    the module averages before φ's affine last layer; symmetric in the units."""
+    from flax import nnx
+
+    from cdstraj_jax.models.denoiser import Omega
+
+    omega = Omega(5, 16, rngs=nnx.Rngs(params=0))
+    units = jax.random.normal(jax.random.key(1), (3, 2, 7, 5, 2))  # [B, M, K, F, 2]
+    p = {n: getattr(omega, n) for n in ("phi1", "phi2", "rho1", "rho2")}
+    w = {
+        n: (np.asarray(v.kernel.value, np.float64), np.asarray(v.bias.value, np.float64))
+        for n, v in p.items()
+    }
+    silu = lambda a: a / (1.0 + np.exp(-a))  # noqa: E731
+    lin = lambda n, a: a @ w[n][0] + w[n][1]  # noqa: E731
+    x = np.asarray(units, np.float64).reshape(3, 2, 7, 10)
+    phi = lin("phi2", silu(lin("phi1", x)))  # φ of every unit, [B, M, K, H]
+    expected = lin("rho2", silu(lin("rho1", silu(phi.mean(axis=-2))))).reshape(3, 2, 5, 2)
+    out = omega(units)
+    chex.assert_trees_all_close(out, expected.astype(np.float32), rtol=1e-5, atol=1e-6)
+    perm = jax.random.permutation(jax.random.key(2), 7)
+    chex.assert_trees_all_close(omega(units[:, :, perm]), out, rtol=1e-5, atol=1e-6)

@@ -103,6 +103,10 @@ class ModelConfig:
             and the decoder's means and deviations are multiplied by it on the way out.
         residual_to_cv: the decoder predicts the target's future as a residual to its
             constant-velocity extrapolation (otherwise as absolute agent-frame positions).
+        residual_increments: the decoder's mean outputs are the residual's per-frame
+            increments, summed along the future: ``μ_t = base_t + (s / F) Σ_{τ ≤ t} z_τ``, so a
+            residual grows from zero at the present, as a velocity error does, rather than
+            being free at every frame (``μ_t = base_t + s z_t``).
         cv_lookback_frames: history frames the constant-velocity extrapolations (of the
             target, and of the neighbours for the diffusion target) average the velocity over.
         max_neighbours: the nearest this many present neighbours (distance at their last
@@ -131,6 +135,7 @@ class ModelConfig:
     leaky_slope: float = 0.1
     position_scale_m: float = 10.0
     residual_to_cv: bool = True
+    residual_increments: bool = False
     cv_lookback_frames: int = 3
     max_neighbours: int = 24
     use_diffusion: bool = True

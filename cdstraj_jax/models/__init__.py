@@ -15,7 +15,14 @@ from cdstraj_jax.models.cdstraj import (
     param_count,
     predict,
 )
-from cdstraj_jax.models.decoder import NUM_LAT, NUM_LON, NUM_MODES, mode_index, mode_onehots
+from cdstraj_jax.models.decoder import (
+    NUM_LAT,
+    NUM_LON,
+    NUM_MODES,
+    gaussian_params,
+    mode_index,
+    mode_onehots,
+)
 from cdstraj_jax.models.geometry import constant_velocity
 from cdstraj_jax.models.mixture import sample_trajectories
 from cdstraj_jax.models.network import Architecture, CDSTraj
@@ -38,6 +45,7 @@ __all__ = [
     "default_schedule",
     "graphdef",
     "init",
+    "gaussian_params",
     "mode_index",
     "mode_onehots",
     "model_inputs",

@@ -6,7 +6,9 @@ Modes are ordered lateral-major, ``m = lat · 2 + lon`` (keep/normal, keep/braki
 Each output step is a bivariate Gaussian ``(μx, μy, σx, σy, ρ)``: with ``z`` the decoder's
 5 raw outputs and ``s`` the position scale (metres), ``μ = base + s · z_{0:2}``,
 ``σ = s · exp(z_{2:4})``, ``ρ = tanh(z_4)``, where ``base`` is the constant-velocity
-extrapolation of the target (or 0, see ``ModelConfig.residual_to_cv``).
+extrapolation of the target (or 0, see ``ModelConfig.residual_to_cv``). With
+``ModelConfig.residual_increments`` the means sum per-frame increments instead:
+``μ_t = base_t + (s / F) Σ_{τ ≤ t} z_{τ, 0:2}``.
 """
 
 from __future__ import annotations
@@ -34,15 +36,23 @@ def mode_index(lat: jax.Array, lon: jax.Array) -> jax.Array:
     return jnp.asarray(lat, jnp.int32) * NUM_LON + jnp.asarray(lon, jnp.int32)
 
 
-def gaussian_params(raw: jax.Array, base: jax.Array, scale: float):
+def gaussian_params(raw: jax.Array, base: jax.Array, scale: float, increments: bool = False):
     """``raw [..., F, 5]`` → ``(μ [..., F, 2], σ [..., F, 2], ρ [..., F])`` in metres.
 
     Args:
         raw: decoder outputs.
         base: ``[..., F, 2]`` (broadcastable) offset of the means, metres.
         scale: metres per unit of ``raw``.
+        increments: the means' outputs are per-frame increments of the offset from ``base``
+            (``μ_t = base_t + (s / F) Σ_{τ ≤ t} z_τ``; a constant ``z`` reaches ``s z`` at the
+            last frame ``F``, as the plain ``μ_t = base_t + s z_t`` does). Static.
     """
-    mu = base + scale * raw[..., :2]
+    z = raw[..., :2]
+    if increments:
+        # Divided by F so that the two parametrisations have the same range at the horizon
+        # and the near-zero initial decoder (TrajectoryDecoder) stays near ``base`` in both.
+        z = jnp.cumsum(z, axis=-2) / raw.shape[-2]
+    mu = base + scale * z
     sigma = scale * jnp.exp(raw[..., 2:4])
     rho = jnp.tanh(raw[..., 4])
     return mu, sigma, rho

@@ -107,7 +107,8 @@ class Omega(nnx.Module):
 
     The units are i.i.d. samples, so ``Ω`` is a DeepSets map, symmetric in the units and
     defined for any ``K`` (training uses fewer units than inference):
-    ``Ŷ = ρ(mean_k φ(unit_k))`` with ``φ``, ``ρ`` two-layer MLPs (SiLU).
+    ``Ŷ = ρ(mean_k φ(unit_k))`` with ``φ``, ``ρ`` two-layer MLPs (SiLU); ``φ``'s last layer
+    is applied to the mean (it is affine, so the mean commutes with it).
 
     Args:
         fut_len: ``F``.
@@ -126,6 +127,8 @@ class Omega(nnx.Module):
     def __call__(self, units: jax.Array) -> jax.Array:
         """``units [..., K, F, 2]`` (scaled residuals) ``-> Ŷ [..., F, 2]`` (same units)."""
         x = units.reshape(*units.shape[:-2], 2 * self.fut_len)
-        pooled = jnp.mean(self.phi2(jax.nn.silu(self.phi1(x))), axis=-2)
+        # φ's second layer is affine, so the mean over the K units goes before it:
+        # mean_k(W h_k + b) = W mean_k(h_k) + b, the same map on K times fewer rows.
+        pooled = self.phi2(jnp.mean(jax.nn.silu(self.phi1(x)), axis=-2))
         y = self.rho2(jax.nn.silu(self.rho1(jax.nn.silu(pooled))))
         return y.reshape(*y.shape[:-1], self.fut_len, 2)

@@ -282,7 +282,7 @@ class CDSTraj(nnx.Module):
             g = self.fuse(g, dif)
         lat_lp, lon_lp, mode_lp, raw = self.decoder(g)
         base = x["target_cv"][:, None] if m.residual_to_cv else jnp.zeros_like(raw[..., :2])
-        mu, sigma, rho = gaussian_params(raw, base, m.position_scale_m)
+        mu, sigma, rho = gaussian_params(raw, base, m.position_scale_m, m.residual_increments)
         outs = dict(
             mode_log_probs=mode_lp,
             lat_log_probs=lat_lp,
