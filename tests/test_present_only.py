@@ -68,3 +68,34 @@ def test_present_rows_lstm_and_gradient(fraction):
     np.testing.assert_allclose(np.asarray(y1), np.asarray(y2), rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=0, atol=1e-6)
     assert encoders.present_chunk(r) == 3  # a quarter of the rows, rounded up
+
+
+def test_lstm_repeat_readout_inside_the_scan():
+    """``repeat(x, steps, readout=f)`` is ``f`` of every step of ``repeat(x, steps)``, its
+    gradient too (the decoder reads its 5 Gaussian parameters out inside the scan)."""
+    lstm = encoders.LSTM(3, 8, rngs=nnx.Rngs(0))
+    out = nnx.Linear(8, 5, rngs=nnx.Rngs(1))
+    x = jnp.asarray(np.random.default_rng(2).standard_normal((4, 6, 3)), jnp.float32)
+
+    def inside(x):
+        return lstm.repeat(x, 7, readout=out)
+
+    def after(x):
+        return out(lstm.repeat(x, 7))
+
+    y1, y2 = inside(x), after(x)
+    assert y1.shape == (4, 6, 7, 5) and lstm.repeat(x, 7).shape == (4, 6, 7, 8)
+    np.testing.assert_allclose(np.asarray(y1), np.asarray(y2), rtol=1e-6, atol=1e-6)
+    g1 = jax.grad(lambda a: jnp.sum(jnp.sin(inside(a))))(x)
+    g2 = jax.grad(lambda a: jnp.sum(jnp.sin(after(a))))(x)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-5, atol=1e-6)
+    # the readout changes the result: it is applied, not ignored
+    assert not np.allclose(np.asarray(y1), np.asarray(lstm.repeat(x, 7))[..., :5])
+
+
+def test_inverse_permutation_undoes_the_order():
+    order = jnp.asarray(np.random.default_rng(3).permutation(13), jnp.int32)
+    inv = geometry.inverse_permutation(order)
+    np.testing.assert_array_equal(np.asarray(inv[order]), np.arange(13))
+    values = jnp.arange(13.0) ** 2
+    np.testing.assert_array_equal(np.asarray(values[order][inv]), np.asarray(values))

@@ -94,7 +94,7 @@ class TrajectoryDecoder(nnx.Module):
 
     def __call__(self, cond: jax.Array) -> jax.Array:
         """``cond [..., in_dim]`` → raw Gaussian parameters ``[..., F, 5]``."""
-        return self.out(self.lstm.repeat(cond, self.fut_len))
+        return self.lstm.repeat(cond, self.fut_len, readout=self.out)
 
 
 class ManeuverDecoder(nnx.Module):

@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from cdstraj_jax.models.geometry import inverse_permutation
+
 
 def sinusoidal_embedding(pos: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
     """Transformer sinusoidal embedding ``[sin(p ω_j), cos(p ω_j)]``, ``ω_j = P^{-j/(dim/2)}``.
@@ -77,7 +79,7 @@ def present_rows(fn, valid: jax.Array, xs, out_shape: tuple[int, ...], dtype) ->
         return None, y
 
     _, ys = jax.lax.scan(body, None, (jnp.arange(n), xs_c))
-    out = jnp.zeros((r, *out_shape), dtype).at[order].set(ys.reshape(n * chunk, *out_shape)[:r])
+    out = ys.reshape(n * chunk, *out_shape)[:r][inverse_permutation(order)]
     return jnp.where(valid.reshape(r, *(1,) * len(out_shape)), out, 0.0)
 
 
@@ -140,15 +142,23 @@ class LSTM(nnx.Module):
         final, ys = jax.lax.scan(step, (zeros, zeros), xs)
         return jnp.moveaxis(ys, 0, -2), final
 
-    def repeat(self, x: jax.Array, steps: int) -> jax.Array:
+    def repeat(self, x: jax.Array, steps: int, readout=None) -> jax.Array:
         """Runs ``steps`` steps with the same input ``x [..., in]`` at each (the decoder).
 
-        The input projection is computed once. Returns ``[..., steps, hidden]``.
+        The input projection is computed once. Returns ``[..., steps, hidden]``, or with
+        ``readout`` (a map ``[..., hidden] -> [..., out]``) ``[..., steps, out]``: applied
+        inside the scan, so the hidden states of every step are never stacked.
         """
         zeros = jnp.zeros(x.shape[:-1] + (self.hidden,), x.dtype)
         xw = self.input(x)
         step = self._step()
-        _, ys = jax.lax.scan(lambda c, _: step(c, (xw, None)), (zeros, zeros), None, length=steps)
+        read = (lambda h: h) if readout is None else readout
+
+        def body(carry, _):
+            carry, h = step(carry, (xw, None))
+            return carry, read(h)
+
+        _, ys = jax.lax.scan(body, (zeros, zeros), None, length=steps)
         return jnp.moveaxis(ys, 0, -2)
 
 

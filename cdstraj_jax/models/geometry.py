@@ -75,6 +75,15 @@ def diffusion_chunk(num_agents: int, num_units: int) -> int:
     return max(1, min(DIFFUSION_CHUNK_ROWS // num_units, -(-num_agents // 4)))
 
 
+def inverse_permutation(order: jax.Array) -> jax.Array:
+    """``inv`` with ``inv[order[j]] = j``: ``values[inv]`` puts row ``j`` of ``values`` (in
+    ``order``) back at row ``order[j]``. A gather by it fills the output once, where scattering
+    into zeros fills (and pages in) a second buffer of the whole output first."""
+    return (
+        jnp.zeros(order.shape, order.dtype).at[order].set(jnp.arange(order.size, dtype=order.dtype))
+    )
+
+
 def present_units(units_of, keys, prep, valid, num_units: int, shape: tuple[int, ...]):
     """``units_of(key, prep)`` for the present slots only: ``[B, M, K, *shape]``, 0 where absent.
 
@@ -116,7 +125,7 @@ def present_units(units_of, keys, prep, valid, num_units: int, shape: tuple[int,
 
     buf = jnp.zeros((n_max * chunk, num_units, *shape), dtype)
     buf = jax.lax.fori_loop(0, n_chunks, body, buf)
-    units = jnp.zeros((p, num_units, *shape), dtype).at[order].set(buf[:p])
+    units = buf[:p][inverse_permutation(order)]
     return jnp.where(flat_valid.reshape(p, *(1,) * (1 + len(shape))), units, 0.0).reshape(
         b, m, num_units, *shape
     )
