@@ -51,6 +51,8 @@ def test_folds_refuse_a_refit_or_an_ensemble_and_a_single_fold(tmp_path, capsys)
         (["--folds", "5", "--only", "sumo-refit-s0"], "--folds runs no refit and no ensemble"),
         (["--folds", "5", "--only", "F-ens"], "--only F-ens: not a run of this invocation"),
         (["--folds", "1"], "--folds 1: cross-validation needs two folds or more"),
+        (["--fold-subset", "0"], "--fold-subset needs --folds"),
+        (["--folds", "5", "--fold-subset", "1", "5"], "--fold-subset [5]: folds are 0 to 4"),
     ):
         with pytest.raises(SystemExit) as e:
             cli.main([*argv, "--out", str(tmp_path / "o"), "--write", str(tmp_path / "r.md")])
@@ -72,7 +74,10 @@ def test_cross_validation_scores_every_window_once_and_pools_the_folds(tmp_path)
     root = tmp_path / "folds3"
     runs = [("F-s0", {"train.seed": 0}, FOLD_CFG)]
     meta = {"commit": "abc1234", "machine": "test machine"}
-    got = folds.cross_validate(root, tracks, samples, FOLD_CFG, runs, meta, 3)
+    # A subset of the folds trains only those and pools nothing until the rest are scored.
+    assert folds.cross_validate(root, tracks, samples, FOLD_CFG, runs, meta, 3, subset={0, 2}) == {}
+    assert (root / "fold2" / "F-s0.json").exists() and not (root / "fold1" / "F-s0.json").exists()
+    got = folds.cross_validate(root, tracks, samples, FOLD_CFG, runs, meta, 3, subset=[1])
     rec = got["F-s0"]
     fold_plan = json.loads((root / "folds.json").read_text())
     # The folds' test scenes are disjoint and cover the sample directory's scenes; no fold

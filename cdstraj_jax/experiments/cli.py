@@ -155,6 +155,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fold-seed", type=int, default=0, help="seed of the scenes' deal into --folds folds"
     )
+    p.add_argument(
+        "--fold-subset",
+        nargs="+",
+        type=int,
+        metavar="k",
+        help="train and score only these folds (e.g. to screen a variant, or to split the "
+        "folds over processes); the pooled tables are written once every fold is scored",
+    )
     p.add_argument("--write", default=str(REPO / "docs" / "results.md"))
     p.add_argument("--render-only", action="store_true")
     p.add_argument(
@@ -173,6 +181,12 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.folds is not None and args.folds < 2:
         p.error(f"--folds {args.folds}: cross-validation needs two folds or more")
+    if args.fold_subset is not None:
+        if args.folds is None:
+            p.error("--fold-subset needs --folds")
+        bad = [k for k in args.fold_subset if not 0 <= k < args.folds]
+        if bad:
+            p.error(f"--fold-subset {bad}: folds are 0 to {args.folds - 1}")
     try:
         markers(args.block)  # a bad name fails (exit status 2) before any training
         experiments(args)  # so does an --only name that selects nothing
@@ -197,8 +211,10 @@ def run(args, argv: list[str]) -> None:
     if args.folds:
         if not args.render_only:
             meta = invocation_meta(args)
-            for name in args.dataset:
-                run_folds(name, args, meta)
+            pooled = [run_folds(name, args, meta) for name in args.dataset]
+            if not all(pooled):
+                print("not every fold is scored yet: the pooled tables are not written")
+                return
         text = render_folds(out, argv, args.folds, args.fold_seed, args.block)
     else:
         if not args.render_only:

@@ -183,6 +183,7 @@ def cross_validate(
     meta: dict,
     folds: int,
     seed: int = 0,
+    subset=None,
 ) -> dict[str, dict]:
     """Trains and scores every run on every fold, then pools each run's folds (cached).
 
@@ -197,9 +198,11 @@ def cross_validate(
         meta: what every record carries.
         folds: K.
         seed: the deal's seed.
+        subset: train and score only these folds (``None``: all).
 
     Returns:
-        ``{run name: pooled record}`` (:func:`~cdstraj_jax.experiments.pooled.pool_run`).
+        ``{run name: pooled record}`` (:func:`~cdstraj_jax.experiments.pooled.pool_run`), or
+        ``{}`` while a fold of a run is not scored (only with ``subset``).
     """
     from cdstraj_jax.config import to_dict, to_record
     from cdstraj_jax.experiments import runs as execute
@@ -208,6 +211,8 @@ def cross_validate(
 
     fold_dirs = prepare_folds(root, tracks, samples, base.data, folds, seed)
     for k, (fold, split) in enumerate(fold_dirs):
+        if subset is not None and k not in subset:
+            continue
         fold_samples = fold / "samples"
         execute.score_baseline(
             "cv", fold, fold_samples, with_split(base, split), {**meta, "fold": k}
@@ -224,6 +229,14 @@ def cross_validate(
             execute.train_and_score(
                 f"{run_name}-fold{k}", cfg, workdir, fold_samples, result, rec_meta
             )
+    scored = all(
+        (fold / "cv.json").exists()
+        and execute.is_cached(fold / f"{name}.json", to_dict(with_split(cfg, split)))
+        for fold, split in fold_dirs
+        for name, _, cfg in runs
+    )
+    if not scored:
+        return {}
     return {run_name: pool_run(root, run_name, meta) for run_name, _, _ in runs}
 
 
@@ -235,7 +248,8 @@ def run_folds(name: str, args, meta: dict) -> dict[str, dict]:
     (it never sees the data set).
 
     Returns:
-        ``{run name: pooled record}``.
+        ``{run name: pooled record}``, or ``{}`` while a fold is not scored
+        (``--fold-subset``).
     """
     from cdstraj_jax.experiments.data import prepare_data
     from cdstraj_jax.experiments.plan import plan
@@ -248,5 +262,13 @@ def run_folds(name: str, args, meta: dict) -> dict[str, dict]:
         pretrain(pre, out, base, args, samples, meta)
     root = fold_root(out, args.folds, args.fold_seed)
     return cross_validate(
-        root, out / "tracks.parquet", samples, base, runs, meta, args.folds, args.fold_seed
+        root,
+        out / "tracks.parquet",
+        samples,
+        base,
+        runs,
+        meta,
+        args.folds,
+        args.fold_seed,
+        getattr(args, "fold_subset", None),
     )
