@@ -62,6 +62,16 @@ def test_rmse_sums_over_valid_samples_then_divides():
     assert r["rmse_by_lat_maneuver_m"]["left"]["1s"] == pytest.approx(4.0)
     assert r["rmse_by_lat_maneuver_m"]["left"]["3s"] is None
     assert r["rmse_by_lon_maneuver_m"]["braking"]["1s"] is None
+    # the components in the target's frame, and their signed means (the padding never counts)
+    assert r["rmse_along_m"]["1s"] == pytest.approx(np.sqrt(9 / 2))
+    assert r["rmse_across_m"]["1s"] == pytest.approx(np.sqrt(16 / 2))
+    assert r["bias_along_m"]["1s"] == pytest.approx(1.5)
+    assert r["bias_across_m"]["2s"] == pytest.approx(2.0)
+    assert r["bias_along_m"]["3s"] == pytest.approx(3.0) and r["bias_across_m"]["3s"] == 0.0
+    for h in ("1s", "3s"):
+        assert r["rmse_along_m"][h] ** 2 + r["rmse_across_m"][h] ** 2 == pytest.approx(
+            r["rmse_m"][h] ** 2
+        )
 
 
 def test_neighbour_min_ade_fde_takes_best_of_k():

@@ -44,6 +44,9 @@ class MetricAccumulator:
         self.fut_len, self.sample_hz = fut_len, sample_hz
         z = lambda: np.zeros(fut_len, np.float64)  # noqa: E731
         self.sq, self.n, self.dist = z(), z(), z()
+        # per axis of the target's frame (x along its heading at t0, y across, left +)
+        self.err_sum = np.zeros((fut_len, 2))
+        self.err_sq = np.zeros((fut_len, 2))
         self.nll, self.nll_n = z(), z()
         self.lat_sq = np.zeros((len(LAT_CLASSES), fut_len))
         self.lat_n = np.zeros((len(LAT_CLASSES), fut_len))
@@ -77,7 +80,11 @@ class MetricAccumulator:
             lat_pred, lon_pred: ``[B]`` predicted classes (for maneuver accuracy).
         """
         m = np.asarray(fut_mask, bool) & np.asarray(sample_mask, bool)[:, None]
-        err2 = ((np.asarray(pred, np.float64) - np.asarray(fut, np.float64)) ** 2).sum(-1)
+        err = np.asarray(pred, np.float64) - np.asarray(fut, np.float64)
+        err = np.where(m[..., None], err, 0.0)  # absent true positions may hold anything
+        err2 = (err**2).sum(-1)
+        self.err_sum += err.sum(0)
+        self.err_sq += (err**2).sum(0)
         self.sq += np.where(m, err2, 0.0).sum(0)
         self.dist += np.where(m, np.sqrt(err2), 0.0).sum(0)
         self.n += m.sum(0)
@@ -133,6 +140,20 @@ class MetricAccumulator:
             "fde_m": safe(self.dist[-1], self.n[-1]),
             "samples": self.samples,
             "valid_points_by_horizon": {k: int(self.n[i]) for k, i in steps.items()},
+            # The error's two components in the target's frame: its RMSE and its mean (the
+            # signed bias: along > 0 is ahead of the true position, across > 0 left of it).
+            "rmse_along_m": {
+                k: _sqrt(safe(self.err_sq[i, 0], self.n[i])) for k, i in steps.items()
+            },
+            "rmse_across_m": {
+                k: _sqrt(safe(self.err_sq[i, 1], self.n[i])) for k, i in steps.items()
+            },
+            "bias_along_m": {
+                k: _float(safe(self.err_sum[i, 0], self.n[i])) for k, i in steps.items()
+            },
+            "bias_across_m": {
+                k: _float(safe(self.err_sum[i, 1], self.n[i])) for k, i in steps.items()
+            },
             "rmse_by_lat_maneuver_m": {
                 name: {
                     k: _sqrt(safe(self.lat_sq[c, i], self.lat_n[c, i])) for k, i in steps.items()
@@ -157,3 +178,7 @@ class MetricAccumulator:
 
 def _sqrt(x):
     return None if x is None else float(np.sqrt(x))
+
+
+def _float(x):
+    return None if x is None else float(x)
