@@ -8,6 +8,7 @@ import json
 import pytest
 
 from cdstraj_jax.config import (
+    ADDED_KEYS,
     CONFIG_FORMAT,
     FORMAT_1_NULLS,
     Config,
@@ -86,3 +87,24 @@ def test_a_workdir_without_a_record_says_so(tmp_path):
     (tmp_path / "config.json").write_text("{")
     with pytest.raises(InputError, match="not a readable run config"):
         read_config(tmp_path)
+
+
+def test_a_record_that_predates_a_key_is_a_run_of_its_old_behaviour(tmp_path):
+    """A cached run written before a key existed compares equal to today's config with the
+    key at its old behaviour (no "another config"), and unequal to the key set otherwise."""
+    from cdstraj_jax.experiments.runs import is_cached
+
+    record = to_record(Config())
+    for section, key in ADDED_KEYS:
+        del record[section][key]
+    assert from_dict(record) == Config()
+    for (section, key), value in ADDED_KEYS.items():
+        assert migrate(record)[section][key] == value == getattr(getattr(Config(), section), key)
+    path = tmp_path / "F-s0.json"
+    path.write_text(json.dumps({"config": record}))
+    assert is_cached(path, to_dict(Config()))
+    other = dataclasses.replace(
+        Config(), model=dataclasses.replace(Config().model, residual_increments=True)
+    )
+    with pytest.raises(SystemExit):
+        is_cached(path, to_dict(other))

@@ -13,6 +13,7 @@ Every name is importable from here (``from cdstraj_jax.config import Config, ove
 
 from cdstraj_jax.config.overrides import load_config, override
 from cdstraj_jax.config.records import (
+    ADDED_KEYS,
     CONFIG_FORMAT,
     FORMAT_1_NULLS,
     config_diff,
@@ -33,6 +34,7 @@ from cdstraj_jax.config.variants import ABLATIONS, ablation, refit
 __all__ = [
     "ABLATIONS",
     "CONFIG_FORMAT",
+    "ADDED_KEYS",
     "FORMAT_1_NULLS",
     "Config",
     "DataConfig",

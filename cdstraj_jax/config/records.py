@@ -36,6 +36,12 @@ FORMAT_1_NULLS = {
 }
 """What a ``null`` of these format-1 keys meant (the values of format 2, fixed here even if a
 default changes)."""
+ADDED_KEYS = {
+    ("model", "residual_increments"): False,
+}
+"""Keys added after records were written, with the value that is the behaviour of a record
+without them (fixed here even if a default changes): a cached run of the code before a key
+existed is a run of this value, not of another config."""
 
 
 def to_record(cfg: Config) -> dict:
@@ -46,7 +52,8 @@ def to_record(cfg: Config) -> dict:
 
 def migrate(record: dict) -> dict:
     """A saved config record of any format as a :func:`to_dict` dict of today's (without its
-    ``"format"``): format 1's ``null`` keys get the value they meant.
+    ``"format"``): format 1's ``null`` keys get the value they meant, and a key the record
+    predates (:data:`ADDED_KEYS`) the value that was its behaviour.
 
     Raises:
         InputError: the record's format is not an integer, or newer than this code's.
@@ -65,6 +72,9 @@ def migrate(record: dict) -> dict:
         for (section, key), value in FORMAT_1_NULLS.items():
             if isinstance(d.get(section), dict) and d[section].get(key, value) is None:
                 d[section] = {**d[section], key: value}
+    for (section, key), value in ADDED_KEYS.items():
+        if isinstance(d.get(section), dict) and key not in d[section]:
+            d[section] = {**d[section], key: value}
     return d
 
 
