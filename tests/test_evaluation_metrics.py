@@ -95,3 +95,34 @@ def test_neighbour_min_ade_fde_takes_best_of_k():
     r = acc.result()
     assert r["nbr_min_ade_m"] == pytest.approx(1.0)
     assert r["nbr_min_fde_m"] == pytest.approx(1.0)
+
+
+def test_maneuver_calibration_ece_reliability_and_majority_share():
+    acc = MetricAccumulator(fut_len=5, sample_hz=1.0)
+    lat_probs = np.array(
+        [[0.95, 0.03, 0.02], [0.95, 0.03, 0.02], [0.25, 0.55, 0.20], [0.30, 0.15, 0.55], [1, 0, 0]]
+    )
+    lat = np.array([0, 1, 1, 2, 0])  # hit, miss, hit, hit; the fifth is padding
+    zeros = np.zeros((5, 5, 2))
+    acc.add(
+        pred=zeros,
+        fut=zeros,
+        fut_mask=np.ones((5, 5), bool),
+        sample_mask=np.array([True, True, True, True, False]),
+        lat=lat,
+        lon=np.zeros(5, int),
+        lat_pred=lat_probs.argmax(-1),
+        lon_pred=np.zeros(5, int),
+        lat_probs=lat_probs,
+        lon_probs=np.tile([0.7, 0.3], (5, 1)),
+    )
+    r = acc.result()
+    # bins [0.9, 1): 2 windows, accuracy 0.5 at confidence 0.95; [0.5, 0.6): 2, 1.0 at 0.55
+    assert r["lat_ece"] == pytest.approx(2 / 4 * 0.45 + 2 / 4 * 0.45)
+    assert r["lat_majority_share"] == pytest.approx(2 / 4)  # class 1, twice of four
+    rel = {tuple(round(e, 1) for e in b["bin"]): b for b in r["lat_reliability"]}
+    assert set(rel) == {(0.5, 0.6), (0.9, 1.0)}
+    assert rel[(0.9, 1.0)]["windows"] == 2 and rel[(0.9, 1.0)]["accuracy"] == 0.5
+    assert rel[(0.5, 0.6)]["confidence"] == pytest.approx(0.55)
+    # always "normal" at 0.7: right every time, so under-confident by 0.3
+    assert r["lon_majority_share"] == 1.0 and r["lon_ece"] == pytest.approx(0.3)

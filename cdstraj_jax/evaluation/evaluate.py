@@ -205,10 +205,12 @@ def evaluate_points(
         if isinstance(params, ens.Ensemble):
             out = ens.pool(out)  # the distribution NLL and the maneuvers are scored on
         nll = np.asarray(point_nll(out, jnp.asarray(batch["fut"])))
-        lat_pred = lon_pred = None
+        lat_pred = lon_pred = lat_probs = lon_probs = None
         if out.lat_log_probs is not None:
             lat_pred = np.asarray(jnp.argmax(out.lat_log_probs, -1))
             lon_pred = np.asarray(jnp.argmax(out.lon_log_probs, -1))
+            lat_probs = np.exp(np.asarray(out.lat_log_probs, np.float64))
+            lon_probs = np.exp(np.asarray(out.lon_log_probs, np.float64))
         units = mask = None
         if out.nbr_units is not None:
             units = np.asarray(out.nbr_units)
@@ -224,6 +226,8 @@ def evaluate_points(
                 nll=nll,
                 lat_pred=lat_pred,
                 lon_pred=lon_pred,
+                lat_probs=lat_probs,
+                lon_probs=lon_probs,
             )
             if units is not None:
                 acc.add_neighbours(
@@ -300,6 +304,10 @@ def flatten(result: dict) -> dict:
         "nbr_min_fde_m",
         "lat_accuracy",
         "lon_accuracy",
+        "lat_majority_share",
+        "lon_majority_share",
+        "lat_ece",
+        "lon_ece",
     ):
         if result.get(k) is not None:
             out[k] = result[k]

@@ -56,6 +56,12 @@ class MetricAccumulator:
         self.nbr_ade = self.nbr_fde = 0.0
         self.nbr_n = self.nbr_fde_n = 0
         self.lat_correct = self.lon_correct = 0
+        # maneuver calibration: true-class counts, and per confidence bin (the predicted
+        # class's probability, CALIBRATION_BINS equal bins) windows, hits and summed confidence
+        self.maneuvers = {
+            "lat": _Calibration(len(LAT_CLASSES)),
+            "lon": _Calibration(len(LON_CLASSES)),
+        }
 
     def add(
         self,
@@ -69,6 +75,8 @@ class MetricAccumulator:
         nll=None,
         lat_pred=None,
         lon_pred=None,
+        lat_probs=None,
+        lon_probs=None,
     ):
         """Adds one batch.
 
@@ -78,6 +86,8 @@ class MetricAccumulator:
             lat, lon: ``[B]`` true maneuver classes (for the by-class RMSE).
             nll: ``[B, F]`` per-step negative log-likelihood, nats (optional).
             lat_pred, lon_pred: ``[B]`` predicted classes (for maneuver accuracy).
+            lat_probs, lon_probs: ``[B, 3]``, ``[B, 2]`` predicted class probabilities (for
+                the maneuvers' calibration and majority shares).
         """
         m = np.asarray(fut_mask, bool) & np.asarray(sample_mask, bool)[:, None]
         err = np.asarray(pred, np.float64) - np.asarray(fut, np.float64)
@@ -107,6 +117,10 @@ class MetricAccumulator:
                 self.lon_n[c] += mc.sum(0)
             if lon_pred is not None:
                 self.lon_correct += int(((np.asarray(lon_pred) == np.asarray(lon)) & valid).sum())
+
+        for name, truth, probs in (("lat", lat, lat_probs), ("lon", lon, lon_probs)):
+            if truth is not None and probs is not None:
+                self.maneuvers[name].add(np.asarray(probs)[valid], np.asarray(truth)[valid])
 
     def add_neighbours(self, *, samples, nbr_fut, nbr_fut_mask, sample_mask):
         """Adds the diffusion branch's K samples of neighbours' futures.
@@ -173,7 +187,64 @@ class MetricAccumulator:
         if self.lat_correct or self.lon_correct:
             out["lat_accuracy"] = self.lat_correct / max(self.samples, 1)
             out["lon_accuracy"] = self.lon_correct / max(self.samples, 1)
+        for name, cal in self.maneuvers.items():
+            if cal.total:
+                out.update({f"{name}_{k}": v for k, v in cal.result().items()})
         return out
+
+
+CALIBRATION_BINS = 10
+"""Equal-width bins of the predicted class's probability for the maneuvers' calibration."""
+
+
+class _Calibration:
+    """One maneuver head's calibration over batches: the expected calibration error
+    ``ECE = Σ_b (n_b / N) |accuracy_b − confidence_b|`` over :data:`CALIBRATION_BINS` bins of
+    the predicted class's probability (Guo et al. 2017), its reliability table, and the share
+    of the most common true class (the accuracy of always predicting it)."""
+
+    def __init__(self, classes: int):
+        self.true_counts = np.zeros(classes, np.int64)
+        self.n = np.zeros(CALIBRATION_BINS, np.int64)
+        self.hits = np.zeros(CALIBRATION_BINS, np.int64)
+        self.conf = np.zeros(CALIBRATION_BINS)
+
+    @property
+    def total(self) -> int:
+        return int(self.true_counts.sum())
+
+    def add(self, probs: np.ndarray, truth: np.ndarray) -> None:
+        """``probs [B, C]`` predicted probabilities, ``truth [B]`` true classes."""
+        probs = np.asarray(probs, np.float64)
+        truth = np.asarray(truth, np.int64)
+        self.true_counts += np.bincount(truth, minlength=len(self.true_counts))
+        conf = probs.max(-1)
+        hit = probs.argmax(-1) == truth
+        b = np.minimum((conf * CALIBRATION_BINS).astype(np.int64), CALIBRATION_BINS - 1)
+        self.n += np.bincount(b, minlength=CALIBRATION_BINS)
+        self.hits += np.bincount(b, weights=hit, minlength=CALIBRATION_BINS).astype(np.int64)
+        self.conf += np.bincount(b, weights=conf, minlength=CALIBRATION_BINS)
+
+    def result(self) -> dict:
+        """``majority_share``, ``ece`` and ``reliability`` (per non-empty bin: its range,
+        windows, accuracy and mean confidence)."""
+        used = self.n > 0
+        acc = np.where(used, self.hits / np.maximum(self.n, 1), 0.0)
+        conf = np.where(used, self.conf / np.maximum(self.n, 1), 0.0)
+        edges = np.linspace(0.0, 1.0, CALIBRATION_BINS + 1)
+        return {
+            "majority_share": float(self.true_counts.max() / self.total),
+            "ece": float(np.sum(self.n / self.total * np.abs(acc - conf))),
+            "reliability": [
+                {
+                    "bin": [float(edges[i]), float(edges[i + 1])],
+                    "windows": int(self.n[i]),
+                    "accuracy": float(acc[i]),
+                    "confidence": float(conf[i]),
+                }
+                for i in np.flatnonzero(used)
+            ],
+        }
 
 
 def _sqrt(x):
