@@ -59,8 +59,10 @@ def get_config() -> Config:
         data=DataConfig(t0_stride=2, eval_t0_stride=1, split_scenes=US101_SPLIT),
         # The constant-velocity base from the last history step: on these scenes it beats
         # the 3-frame average on every split (benchmarks/cv_lookback.py), and fine-tuned from
-        # SUMO it won on validation at both seeds tried (docs/results.md).
-        model=ModelConfig(cv_lookback_frames=1),
+        # SUMO it won on validation at both seeds tried (docs/results.md). The residual as
+        # per-frame increments: on the 5 pooled folds by scene it is better at every horizon
+        # (+7.8 % at 1 s, where the plain residual lost to CV; docs/results.md).
+        model=ModelConfig(cv_lookback_frames=1, residual_increments=True),
         train=TrainConfig(
             batch_size=64,
             learning_rate=1e-3,

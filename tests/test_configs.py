@@ -27,7 +27,7 @@ def test_urban_config_trains_the_ngsim_model_on_its_own_scenes():
     assert urban.model == ngsim.model and urban.train == ngsim.train
     assert urban.data.split_scenes != ngsim.data.split_scenes
     # chosen on the NGSIM training and validation windows (docs/results.md)
-    assert ngsim.model.cv_lookback_frames == 1
+    assert ngsim.model.cv_lookback_frames == 1 and ngsim.model.residual_increments
     assert (ngsim.train.mse_epochs, ngsim.train.nll_epochs) == (3, 9)
 
 
