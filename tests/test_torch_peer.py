@@ -8,6 +8,8 @@ optional benchmark dependency: ``pip install torch==2.13.0``).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import pytest
 
@@ -18,10 +20,14 @@ torch = pytest.importorskip("torch")
 torch_cdstraj = load_script("torch_cdstraj")
 
 
-def test_same_network_same_outputs():
-    params = cdstraj.init(jax.random.key(0), TINY)
-    batch = synthetic_batch(5, h=TINY.data.hist_len, f=TINY.data.fut_len)
-    res = torch_cdstraj.compare(TINY, params, batch, jax.random.key(1), method="ddpm", steps=None)
+@pytest.mark.parametrize("increments", [False, True])
+def test_same_network_same_outputs(increments):
+    cfg = dataclasses.replace(
+        TINY, model=dataclasses.replace(TINY.model, residual_increments=increments)
+    )
+    params = cdstraj.init(jax.random.key(0), cfg)
+    batch = synthetic_batch(5, h=cfg.data.hist_len, f=cfg.data.fut_len)
+    res = torch_cdstraj.compare(cfg, params, batch, jax.random.key(1), method="ddpm", steps=None)
     assert res["params_torch"] == res["params_jax"] == cdstraj.param_count(params)
     assert res["nbr_pred_mask_equal"]
     for name in ("mode_log_probs", "mu", "sigma", "rho", "nbr_pred", "nbr_spread", "loss"):

@@ -22,7 +22,7 @@ def check_supported(cfg) -> None:
     m, dc = cfg.model, cfg.diffusion
     switches = ("use_diffusion", "use_temporal_encoder", "use_spatial_encoder", "use_st_fusion")
     off = [s for s in (*switches, "use_maneuver_decoder") if not getattr(m, s)]
-    if off or not m.residual_to_cv or m.residual_increments:
+    if off or not m.residual_to_cv:
         raise SystemExit(f"torch peer: only the full model is implemented ({off} off)")
     if dc.schedule != "linear" or (dc.prediction or "eps") != "eps" or dc.clip_x0 is not None:
         raise SystemExit("torch peer: only the linear schedule, ε-prediction and no clip")

@@ -196,7 +196,10 @@ class TorchCDSTraj(nn.Module):
         hdec, _ = self.dec_lstm(cond)
         raw = self.dec_out(hdec).reshape(b, 6, f, 5)
         s = m.position_scale_m
-        mu = target_cv[:, None] + s * raw[..., :2]
+        z = raw[..., :2]
+        if m.residual_increments:  # μ_t = cv_t + (s / F) Σ_{τ ≤ t} z_τ (decoder.gaussian_params)
+            z = torch.cumsum(z, dim=-2) / f
+        mu = target_cv[:, None] + s * z
         sigma = s * torch.exp(raw[..., 2:4])
         rho = torch.tanh(raw[..., 4])
         mode_lp = (lat_lp[:, :, None] + lon_lp[:, None, :]).reshape(b, 6)
