@@ -33,8 +33,8 @@ from cdstraj_jax.config.variants import ABLATIONS, ablation, refit
 
 __all__ = [
     "ABLATIONS",
-    "CONFIG_FORMAT",
     "ADDED_KEYS",
+    "CONFIG_FORMAT",
     "FORMAT_1_NULLS",
     "Config",
     "DataConfig",

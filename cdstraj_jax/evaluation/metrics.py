@@ -92,11 +92,12 @@ class MetricAccumulator:
         m = np.asarray(fut_mask, bool) & np.asarray(sample_mask, bool)[:, None]
         err = np.asarray(pred, np.float64) - np.asarray(fut, np.float64)
         err = np.where(m[..., None], err, 0.0)  # absent true positions may hold anything
-        err2 = (err**2).sum(-1)
+        sq_axes = err**2
+        err2 = sq_axes.sum(-1)  # 0 where masked, so the sums below need no mask
         self.err_sum += err.sum(0)
-        self.err_sq += (err**2).sum(0)
-        self.sq += np.where(m, err2, 0.0).sum(0)
-        self.dist += np.where(m, np.sqrt(err2), 0.0).sum(0)
+        self.err_sq += sq_axes.sum(0)
+        self.sq += err2.sum(0)
+        self.dist += np.sqrt(err2).sum(0)
         self.n += m.sum(0)
         self.samples += int(np.asarray(sample_mask, bool).sum())
         if nll is not None:

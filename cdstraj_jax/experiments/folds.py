@@ -210,6 +210,15 @@ def cross_validate(
     from cdstraj_jax.experiments.scores import backfill_errors
 
     fold_dirs = prepare_folds(root, tracks, samples, base.data, folds, seed)
+    # The folds left out must already hold every run (of this config: a stale record exits
+    # here, before any training) for the folds to pool.
+    others_scored = all(
+        (fold / "cv.json").exists()
+        and execute.is_cached(fold / f"{name}.json", to_dict(with_split(cfg, split)))
+        for k, (fold, split) in enumerate(fold_dirs)
+        if subset is not None and k not in subset
+        for name, _, cfg in runs
+    )
     for k, (fold, split) in enumerate(fold_dirs):
         if subset is not None and k not in subset:
             continue
@@ -229,13 +238,7 @@ def cross_validate(
             execute.train_and_score(
                 f"{run_name}-fold{k}", cfg, workdir, fold_samples, result, rec_meta
             )
-    scored = all(
-        (fold / "cv.json").exists()
-        and execute.is_cached(fold / f"{name}.json", to_dict(with_split(cfg, split)))
-        for fold, split in fold_dirs
-        for name, _, cfg in runs
-    )
-    if not scored:
+    if not others_scored:
         return {}
     return {run_name: pool_run(root, run_name, meta) for run_name, _, _ in runs}
 
@@ -270,5 +273,5 @@ def run_folds(name: str, args, meta: dict) -> dict[str, dict]:
         meta,
         args.folds,
         args.fold_seed,
-        getattr(args, "fold_subset", None),
+        args.fold_subset,
     )
