@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.stats import multivariate_normal
 
@@ -80,18 +80,18 @@ def test_the_cs_lstm_test_time_formula_is_not_what_we_compute():
     dx=st.floats(-3, 3),
     dy=st.floats(-3, 3),
 )
+@example(mx=32.50968728216009, my=0.0, sx=0.05078125, sy=1.5, rho=0.875, dx=0.85, dy=0.0)
 def test_bivariate_nll_matches_scipy(mx, my, sx, sy, rho, dx, dy):
-    mu, sigma = np.array([mx, my]), np.array([sx, sy])
-    y = mu + sigma * np.array([dx, dy])
-    ours = float(
-        losses.bivariate_nll(
-            jnp.asarray(mu, jnp.float32),
-            jnp.asarray(sigma, jnp.float32),
-            jnp.float32(rho),
-            jnp.asarray(y, jnp.float32),
-        )
+    # The reference sees the float32-rounded inputs: rounding a 32 m position moves y − μ by
+    # up to 2e-6 m, which at σ = 0.05 m is itself a 2e-4 change in the NLL.
+    f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
+    mu, sigma = f32([mx, my]), f32([sx, sy])
+    rho, y = f32(rho), f32(mu.astype(np.float64) + sigma * np.array([dx, dy]))
+    ours = float(losses.bivariate_nll(jnp.asarray(mu), jnp.asarray(sigma), rho, jnp.asarray(y)))
+    ref = scipy_nll(
+        mu.astype(np.float64), sigma.astype(np.float64), float(rho), y.astype(np.float64)
     )
-    np.testing.assert_allclose(ours, scipy_nll(mu, sigma, rho, y), rtol=2e-4, atol=2e-4)
+    np.testing.assert_allclose(ours, ref, rtol=2e-4, atol=2e-4)
 
 
 def _outputs(rng, b=3, m=6, f=5):

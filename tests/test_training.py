@@ -559,22 +559,49 @@ def test_a_run_keeps_the_moving_average_and_evaluates_it(tmp_path, samples):
     assert max(jax.tree.leaves(gap)) > 1e-4
 
 
-def test_checkpoints_without_an_average_keep_their_layout(tmp_path):
-    """A state without ``ema`` is written as before the field existed (``step``, ``params``,
-    ``opt_state``) and restores; one with it restores it."""
+def test_checkpoints_are_packed_and_the_leaf_by_leaf_layout_still_restores(tmp_path):
+    """A checkpoint stores one array per dtype; a state without ``ema`` packs no average and
+    restores as ``ema=None``; a checkpoint written leaf by leaf (no ``layout`` in its meta,
+    the layout before packing) restores to the same state."""
     import orbax.checkpoint as ocp
+
+    from cdstraj_jax.training.checkpoint import _stored, tree_shapes
+
+    def values(s):
+        return [np.asarray(x) for x in jax.tree.leaves(s)]
 
     opt = loop.make_optimizer(CFG, 1)
     state = loop.init_state(CFG, opt)
+    state = dataclasses.replace(state, step=state.step + 7)
     ck = Checkpointer(tmp_path / "r")
     ck.save(1, state, {"epoch": 0})
     ck.close()
     meta = ocp.StandardCheckpointer().metadata(
         tmp_path / "r" / "checkpoints" / "last" / "1" / "state"
     )
-    assert set(meta.item_metadata.keys()) == {"step", "params", "opt_state"}
+    sizes = {k: v.shape for k, v in meta.item_metadata.items()}
+    n_float = sum(x.size for x in jax.tree.leaves(state) if x.dtype == np.float32)
+    assert sizes["float32"] == (n_float,) and set(sizes) <= {"float32", "int32", "uint32"}
     ck = Checkpointer(tmp_path / "r")
-    back, _ = ck.restore(state)
+    back, back_meta = ck.restore(jax.eval_shape(lambda: state))
     ck.close()
-    assert back.ema is None
-    chex.assert_trees_all_close(leaves(back), leaves(state))
+    assert back.ema is None and back_meta["layout"] == "packed" and int(back.step) == 7
+    chex.assert_trees_all_equal(values(back), values(state))
+
+    legacy = ocp.CheckpointManager(
+        tmp_path / "old" / "checkpoints" / "last",
+        options=ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False),
+    )
+    old_meta = {"epoch": 0, "step": 7, "shapes": tree_shapes(state)}
+    legacy.save(
+        7,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave(_stored(state)), meta=ocp.args.JsonSave(old_meta)
+        ),
+    )
+    legacy.wait_until_finished()
+    legacy.close()
+    ck = Checkpointer(tmp_path / "old")
+    old, _ = ck.restore(state)
+    ck.close()
+    chex.assert_trees_all_equal(values(old), values(state))

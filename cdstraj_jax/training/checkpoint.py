@@ -2,10 +2,17 @@
 
 Two ``orbax.checkpoint.CheckpointManager`` s share the layout ``WORKDIR/checkpoints/last`` (the
 newest ``max_to_keep`` steps) and ``WORKDIR/checkpoints/best`` (the single best step by the
-validation metric, lower is better). Each checkpoint holds a PyTree of arrays (``state``) and a
+validation metric, lower is better). Each checkpoint holds the state's arrays (``state``) and a
 JSON dict (``meta``: the data position, the config hash, parameter shapes). Orbax writes every
 checkpoint to a temporary directory and renames it when complete, so an interrupted save never
 replaces a good checkpoint.
+
+The arrays are stored packed (``meta["layout"] == "packed"``): the state's leaves, in PyTree
+order, raveled and concatenated into one 1-D array per dtype (:func:`pack`), and restored by
+splitting those along the target's structure (:func:`unpack`). A train state is a few hundred
+small arrays, and orbax's cost is per array: packed, a save takes 0.03 s and a restore 0.01 s
+where leaf by leaf they took 0.6-0.9 s and 0.4-0.7 s (the tiny test model's 315 leaves, one
+process on 2 cores). A checkpoint without ``layout`` (written leaf by leaf) still restores.
 
 In a multi-process run (:mod:`cdstraj_jax.training.distributed`) every process opens the same
 directory (a file system they all see) and makes every call, in the same order with the same
@@ -39,6 +46,73 @@ def tree_shapes(tree) -> dict[str, list[int]]:
     """``{"path/to/leaf": shape}`` of a PyTree (for comparing model shapes before restoring)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {jax.tree_util.keystr(p): list(np.shape(x)) for p, x in flat}
+
+
+LAYOUT = "packed"
+"""``meta["layout"]`` of a checkpoint whose arrays are :func:`pack` ed."""
+
+
+def _host(x) -> np.ndarray:
+    """A leaf's value on this host: a replicated array's local copy (in a multi-process run
+    no process can read the global array whole)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        if not x.sharding.is_fully_replicated:
+            raise ValueError(f"cannot pack an array sharded as {x.sharding}: states are replicated")
+        return np.asarray(x.addressable_data(0))
+    return np.asarray(x)
+
+
+def pack(tree) -> dict[str, np.ndarray]:
+    """The leaves of ``tree`` in PyTree order, raveled and concatenated by dtype.
+
+    Returns:
+        ``{dtype name: [n]}``, ``n`` the dtype's leaves' total size.
+    """
+    groups: dict[str, list[np.ndarray]] = {}
+    for x in jax.tree.leaves(tree):
+        host = _host(x)
+        groups.setdefault(host.dtype.name, []).append(host.ravel())
+    return {name: np.concatenate(parts) for name, parts in groups.items()}
+
+
+def packed_structs(tree) -> dict[str, jax.ShapeDtypeStruct]:
+    """The shapes and dtypes :func:`pack` gives ``tree`` (arrays or shape structs)."""
+    sizes: dict[str, int] = {}
+    for x in jax.tree.leaves(tree):
+        name = np.dtype(x.dtype).name
+        sizes[name] = sizes.get(name, 0) + int(np.prod(x.shape, dtype=np.int64))
+    return {name: jax.ShapeDtypeStruct((n,), np.dtype(name)) for name, n in sizes.items()}
+
+
+def unpack(packed: dict, target):
+    """The inverse of :func:`pack`: ``target``'s structure (arrays or shape structs) filled
+    from ``packed``, each leaf placed with the target leaf's sharding where it has one.
+
+    Raises:
+        ValueError: ``packed`` holds other dtypes or sizes than ``target`` needs.
+    """
+    leaves, treedef = jax.tree.flatten(target)
+    offsets = dict.fromkeys(packed, 0)
+    out = []
+    for t in leaves:
+        name, size = np.dtype(t.dtype).name, int(np.prod(t.shape, dtype=np.int64))
+        if name not in packed:
+            raise ValueError(f"no {name} arrays stored (stored: {sorted(packed)})")
+        start = offsets[name]
+        value = np.asarray(packed[name][start : start + size])
+        if value.size != size:
+            raise ValueError(f"{packed[name].size} {name} values stored, the target needs more")
+        offsets[name] = start + size
+        value = value.reshape(t.shape)
+        sharding = getattr(t, "sharding", None)
+        if sharding is None:
+            out.append(jax.device_put(value))
+        else:
+            out.append(jax.make_array_from_callback(value.shape, sharding, lambda i, v=value: v[i]))
+    for name, used in offsets.items():
+        if packed[name].size != used:
+            raise ValueError(f"{packed[name].size} {name} values stored, the target needs {used}")
+    return treedef.unflatten(out)
 
 
 def _stored(state):
@@ -81,7 +155,7 @@ class Checkpointer:
     @staticmethod
     def _args(state, meta):
         return ocp.args.Composite(
-            state=ocp.args.StandardSave(_stored(state)), meta=ocp.args.JsonSave(meta)
+            state=ocp.args.StandardSave(pack(_stored(state))), meta=ocp.args.JsonSave(meta)
         )
 
     def save(self, step: int, state, meta: dict) -> None:
@@ -92,7 +166,7 @@ class Checkpointer:
         patience count from before it) replaces that checkpoint's metadata; the arrays are the
         same step's. It is skipped when nothing but the wall time ``train_s`` would change.
         """
-        meta = {**meta, "shapes": tree_shapes(state)}
+        meta = {**meta, "shapes": tree_shapes(state), "layout": LAYOUT}
         if self.last.latest_step() == step:
             old = self.read_meta(step)
             if _without_time(old) == _without_time(meta):
@@ -112,6 +186,7 @@ class Checkpointer:
         meta = {
             **meta,
             "shapes": tree_shapes(state),
+            "layout": LAYOUT,
             "best_metric": metric,
             "best_value": float(value),
         }
@@ -174,7 +249,10 @@ class Checkpointer:
                 f"checkpoint has parameters the model lacks, e.g. '{extra[0]}'",
             )
         stored = _stored(target)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, stored)
+        if meta.get("layout") == LAYOUT:
+            abstract = packed_structs(stored)
+        else:  # written leaf by leaf
+            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, stored)
         restored = mgr.restore(
             step,
             args=ocp.args.Composite(
@@ -182,6 +260,11 @@ class Checkpointer:
             ),
         )
         state = restored["state"]
+        if meta.get("layout") == LAYOUT:
+            try:
+                state = unpack(state, stored)
+            except ValueError as e:
+                raise InputError(mgr.directory / str(step), f"checkpoint arrays: {e}") from None
         if stored is not target:  # a dataclass state, restored field by field
             state = dataclasses.replace(target, **state)
         return state, dict(restored["meta"])
