@@ -92,6 +92,7 @@ def test_a_checkpoint_packed_for_another_dtype_is_one_line(tmp_path):
     ck.save(1, state(1.0), {})
     target = state(0.0)
     target["params"]["b"] = jnp.zeros(2, jnp.int32)  # same shapes, another dtype
-    with pytest.raises(InputError, match="checkpoint arrays: 1 int32 values stored, the target needs more"):
+    msg = "checkpoint arrays: 1 int32 values stored, the target needs more"
+    with pytest.raises(InputError, match=msg):
         ck.restore(target)
     ck.close()

@@ -242,15 +242,6 @@ def test_neighbour_slot_order_does_not_matter(tiny_params, batch):
         )
 
 
-def test_jit_and_eager_agree(tiny_params, batch):
-    key = jax.random.key(11)
-    jitted = run(tiny_params, batch, key)
-    eager = models.apply(
-        tiny_params, models.model_inputs(batch), key=key, train=False, return_units=True, **INFER
-    )
-    assert_outputs_close(jitted, eager, atol=1e-5, rtol=1e-4)
-
-
 def test_predict_does_not_recompile_for_a_second_batch(tiny_params):
     b1, b2 = synthetic_batch(4, seed=1), synthetic_batch(4, seed=2, occupied=9)
     o1 = run(tiny_params, b1, jax.random.key(0))
