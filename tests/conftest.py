@@ -23,17 +23,16 @@ COMMONROAD_NGSIM = SHARED_DATA / "commonroad-ngsim"
 # the directory and removes it at its end, so nothing compiled outlives the code that built it;
 # the workers and the tests' subprocesses inherit it through the environment. A size limit turns
 # on JAX's file lock (``filelock``), so one worker never reads an entry another is still
-# writing. Every program is cached, however short its compile: each worker and subprocess
-# otherwise compiles the same few hundred small programs (initializers, metrics, restores;
-# 0.1-0.3 s each) again. JAX reads these variables when it is first imported, by a test module
-# after this file.
+# writing. Programs that compile in under 0.5 s are not cached: caching every one (the few
+# hundred initializers, metrics and restores of 0.1-0.3 s) made the suite slower, 622 s against
+# 470 s. JAX reads these variables when it is first imported, by a test module after this file.
 _XLA_CACHE = os.environ.get("CDSTRAJ_TEST_XLA_CACHE")
 if _XLA_CACHE is None:
     _XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")
     os.environ["CDSTRAJ_TEST_XLA_CACHE"] = _XLA_CACHE
     atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
-os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
 os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 * 2**30)
 # LLVM's optimisation of the generated CPU code is about half of a train step's compile time
 # (docs/benchmarks.md) and none of its meaning: the tests check what programs compute, not how
