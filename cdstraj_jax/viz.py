@@ -218,7 +218,13 @@ VALIDATION_PANELS = (
     ("validation RMSE (m)", lambda k: k.startswith("val_rmse_") and k.endswith("_m")),
     ("validation displacement (m)", lambda k: k.endswith("_m")),
     ("validation NLL (nats)", lambda k: "nll" in k),
-    ("validation maneuver accuracy", lambda k: k.endswith("_accuracy")),
+    # each head's accuracy beside the share of its majority class, which a head that always
+    # says "keep" scores
+    (
+        "validation maneuver accuracy",
+        lambda k: k.endswith("_accuracy") or k.endswith("_majority_share"),
+    ),
+    ("validation maneuver calibration (ECE)", lambda k: k.endswith("_ece")),
     ("validation, other", lambda k: True),
 )
 
@@ -243,6 +249,10 @@ _LABELS = {
     "nbr_min_fde_m": "neighbours' minFDE",
     "lat_accuracy": "lateral",
     "lon_accuracy": "longitudinal",
+    "lat_majority_share": "lateral, majority class",
+    "lon_majority_share": "longitudinal, majority class",
+    "lat_ece": "lateral",
+    "lon_ece": "longitudinal",
 }
 
 
@@ -323,10 +333,18 @@ def plot_training_curves(
     best_step = best_checkpoint_step(records, best_metric, selection)
     for ax, (title, keys) in zip(axes[1:n], groups.items(), strict=True):
         # horizons in order, coloured light to dark, so 1 s … 5 s read as a sequence
-        colors = plt.cm.viridis(np.linspace(0.0, 0.85, len(keys)))
-        for k, c in zip(keys, colors, strict=True):
+        # (a majority share takes its head's colour, dotted)
+        lines = [k for k in keys if not k.endswith("_majority_share")]
+        colors = dict(zip(lines, plt.cm.viridis(np.linspace(0.0, 0.85, len(lines))), strict=True))
+        for k in keys:
             rs = [r for r in epochs if r.get(k) is not None]
-            style = dict(color="k", ls="--") if k == best_metric else dict(color=c)
+            head = k.replace("_majority_share", "_accuracy")
+            if k == best_metric:
+                style = dict(color="k", ls="--")
+            elif k != head:
+                style = dict(color=colors.get(head, "0.4"), ls=":")
+            else:
+                style = dict(color=colors[k])
             label = metric_label(k) + (" (selects the best)" if k == best_metric else "")
             ax.plot(
                 [r["step"] for r in rs], [r[k] for r in rs], marker="o", ms=3, label=label, **style

@@ -82,13 +82,20 @@ def test_validation_panels_never_mix_units():
         "val_nll",
         "val_lat_accuracy",
         "val_lon_accuracy",
+        "val_lat_majority_share",
+        "val_lon_ece",
         "val_loss",
     ]
     assert group_validation_keys(keys) == {
         "validation RMSE (m)": ["val_rmse_1s_m", "val_rmse_5s_m", "val_rmse_mean_m"],
         "validation displacement (m)": ["val_ade_m", "val_nbr_min_fde_m"],
         "validation NLL (nats)": ["val_nll"],
-        "validation maneuver accuracy": ["val_lat_accuracy", "val_lon_accuracy"],
+        "validation maneuver accuracy": [
+            "val_lat_accuracy",
+            "val_lat_majority_share",
+            "val_lon_accuracy",
+        ],
+        "validation maneuver calibration (ECE)": ["val_lon_ece"],
         "validation, other": ["val_loss"],
     }
     assert group_validation_keys(["val_nll"]) == {"validation NLL (nats)": ["val_nll"]}
@@ -108,6 +115,7 @@ def test_training_curves_with_every_panel_and_a_stage_change(tmp_path):
             "val_ade_m": 2.0,
             "val_nll": None if e == 0 else 1.0,  # the MSE stage has no NLL
             "val_lat_accuracy": 0.9,
+            "val_lat_majority_share": 0.85,
         }
         for e in range(4)
     ]
@@ -126,6 +134,7 @@ def test_metric_labels_read_as_a_person_names_them():
         "lateral",
     ]
     assert metric_label("val_nll_3s") == "NLL 3 s" and metric_label("val_odd_key") == "odd key"
+    assert metric_label("val_lon_majority_share") == "longitudinal, majority class"
 
 
 def test_a_metric_without_values_gets_no_panel(tmp_path, monkeypatch):
