@@ -23,9 +23,10 @@ COMMONROAD_NGSIM = SHARED_DATA / "commonroad-ngsim"
 # the directory and removes it at its end, so nothing compiled outlives the code that built it;
 # the workers and the tests' subprocesses inherit it through the environment. A size limit turns
 # on JAX's file lock (``filelock``), so one worker never reads an entry another is still
-# writing. Programs that compile in under 0.5 s are not cached: caching every one (the few
-# hundred initializers, metrics and restores of 0.1-0.3 s) made the suite slower, 622 s against
-# 470 s. JAX reads these variables when it is first imported, by a test module after this file.
+# writing. Programs that compile in under 0.5 s are not cached: writing and locking an entry
+# for each of the few hundred small ones (initializers, metrics, restores; 0.1-0.3 s each) did
+# not pay (the suite took 622 s with them, 437-470 s without). JAX reads these variables when it
+# is first imported, by a test module after this file.
 _XLA_CACHE = os.environ.get("CDSTRAJ_TEST_XLA_CACHE")
 if _XLA_CACHE is None:
     _XLA_CACHE = tempfile.mkdtemp(prefix="cdstraj-jax-xla-cache-")

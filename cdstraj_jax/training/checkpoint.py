@@ -10,9 +10,10 @@ replaces a good checkpoint.
 The arrays are stored packed (``meta["layout"] == "packed"``): the state's leaves, in PyTree
 order, raveled and concatenated into one 1-D array per dtype (:func:`pack`), and restored by
 splitting those along the target's structure (:func:`unpack`). A train state is a few hundred
-small arrays, and orbax's cost is per array: packed, a save takes 0.03 s and a restore 0.01 s
-where leaf by leaf they took 0.6-0.9 s and 0.4-0.7 s (the tiny test model's 315 leaves, one
-process on 2 cores). A checkpoint without ``layout`` (written leaf by leaf) still restores.
+small arrays, and orbax's cost is per array: packed, a save takes 0.03-0.06 s and a restore
+0.01-0.05 s where leaf by leaf they took 0.6-0.9 s and 0.4-0.7 s (the tiny test model's 315
+leaves, one process on 2 cores). A checkpoint without ``layout`` (written leaf by leaf) still
+restores.
 
 In a multi-process run (:mod:`cdstraj_jax.training.distributed`) every process opens the same
 directory (a file system they all see) and makes every call, in the same order with the same
@@ -92,6 +93,8 @@ def unpack(packed: dict, target):
         ValueError: ``packed`` holds other dtypes or sizes than ``target`` needs.
     """
     leaves, treedef = jax.tree.flatten(target)
+    # sliced on the host: one transfer per dtype, not a device op per leaf
+    packed = {name: np.asarray(v) for name, v in packed.items()}
     offsets = dict.fromkeys(packed, 0)
     out = []
     for t in leaves:
@@ -99,7 +102,7 @@ def unpack(packed: dict, target):
         if name not in packed:
             raise ValueError(f"no {name} arrays stored (stored: {sorted(packed)})")
         start = offsets[name]
-        value = np.asarray(packed[name][start : start + size])
+        value = packed[name][start : start + size]
         if value.size != size:
             raise ValueError(f"{packed[name].size} {name} values stored, the target needs more")
         offsets[name] = start + size
@@ -249,7 +252,8 @@ class Checkpointer:
                 f"checkpoint has parameters the model lacks, e.g. '{extra[0]}'",
             )
         stored = _stored(target)
-        if meta.get("layout") == LAYOUT:
+        is_packed = meta.get("layout") == LAYOUT
+        if is_packed:
             abstract = packed_structs(stored)
         else:  # written leaf by leaf
             abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, stored)
@@ -260,7 +264,7 @@ class Checkpointer:
             ),
         )
         state = restored["state"]
-        if meta.get("layout") == LAYOUT:
+        if is_packed:
             try:
                 state = unpack(state, stored)
             except ValueError as e:
