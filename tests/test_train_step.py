@@ -88,9 +88,10 @@ def test_other_numbers_reuse_the_trace_and_change_the_step(batch):
     """A step under another learning rate, loss weight, clip norm, seed and diffusion schedule
     runs the same trace, and its numbers do reach the update."""
     fn = train_step.train_step("mse")
-    state = init_state(CFG, train_step.make_optimizer(CFG, 10))
+    devices = tuple(jax.devices()[:1])  # placed as the training loop places them: one compile
+    state = train_step.place(init_state(CFG, train_step.make_optimizer(CFG, 10)), devices)
     key = jax.random.key(0)
-    hp = train_step.hyperparams(CFG, 10)
+    hp = train_step.place(train_step.hyperparams(CFG, 10), devices)
     copy = jax.tree.map(jnp.copy, state)
     first, metrics = fn(copy, batch, key, hp)
     traces = train_step.TRACE_COUNTS["train_step"]
@@ -107,6 +108,7 @@ def test_other_numbers_reuse_the_trace_and_change_the_step(batch):
         ),
         10,
     )
+    other = train_step.place(other, devices)
     second, metrics2 = fn(jax.tree.map(jnp.copy, state), batch, key, other)
     assert train_step.TRACE_COUNTS["train_step"] == traces
     assert bool(metrics["finite"]) and bool(metrics2["finite"])

@@ -151,8 +151,9 @@ def test_a_rejected_update_keeps_the_state(samples):
     """The step applies an update only when the loss, gradient and new parameters are finite."""
     from cdstraj_jax.data.dataset import SampleDataset
 
-    opt, mesh, fns = loop.compiled_steps(CFG, 10, tuple(jax.devices()[:1]))
-    state = loop.init_state(CFG, opt)
+    devices = tuple(jax.devices()[:1])
+    opt, mesh, fns = loop.compiled_steps(CFG, 10, devices)
+    state = loop.place(loop.init_state(CFG, opt), devices)  # as the loop holds it: one compile
     before = jax.tree.map(np.asarray, state)
     _, batch = next(iter(loop.train_batch(SampleDataset(samples), CFG, 0)))
     batch = {**batch, "fut": np.full_like(batch["fut"], np.nan)}
@@ -200,9 +201,12 @@ def test_sharded_step_matches_single_device(tmp_path, samples):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     _, batch = next(loop.train_batch(SampleDataset(samples), CFG, 0))
-    opt, mesh, steps = loop.compiled_steps(CFG, 10, tuple(jax.devices()[:1]))
+    devices = tuple(jax.devices()[:1])
+    opt, mesh, steps = loop.compiled_steps(CFG, 10, devices)
     new, metrics = steps["nll"](
-        loop.init_state(CFG, opt), loop._device_batch(batch, mesh), jax.random.key(3)
+        loop.place(loop.init_state(CFG, opt), devices),
+        loop._device_batch(batch, mesh),
+        jax.random.key(3),
     )
     two = np.load(out)
     one = jax.tree.leaves(jax.tree.map(np.asarray, new.params.state))

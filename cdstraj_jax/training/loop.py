@@ -41,8 +41,6 @@ import time
 from pathlib import Path
 
 import jax
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
 from cdstraj_jax.config import Config
 from cdstraj_jax.config_rules import validate as validate_config
@@ -59,16 +57,14 @@ from cdstraj_jax.training.policy import Selection
 from cdstraj_jax.training.runs import has_checkpoint, init_from_run, prepare_workdir
 from cdstraj_jax.training.state import ema_decay_at, ema_update, init_state
 from cdstraj_jax.training.step import (
-    STAGES,
     TRACE_COUNTS,
-    bound_step,
     compiled_steps,
     hyperparams,
     make_loss_fn,
-    make_mesh,
     make_optimizer,
     make_train_step,
     optimizer,
+    place,
 )
 
 # What other code reaches through this module (the loop's names before it was split).
@@ -84,6 +80,7 @@ __all__ = [
     "make_loss_fn",
     "make_optimizer",
     "make_train_step",
+    "place",
     "train",
     "train_batch",
 ]
@@ -173,7 +170,6 @@ def _train(
     reader_index = jax.process_index() if jax.process_count() > 1 else None
     epochs = tc.mse_epochs + tc.nll_epochs
     total_steps = epochs * ds.num_batches("train", tc.batch_size, num_readers=readers)
-    mesh = make_mesh(devices) if len(devices) > 1 else None
     hp = hyperparams(cfg, total_steps)
     state = init_state(cfg, optimizer(hp))  # the structure to restore into, too
     if tc.init_from is not None and not resume:
@@ -182,17 +178,17 @@ def _train(
     # Every process has checked the workdir before any makes its checkpoint directories.
     distributed.barrier("cdstraj:prepare_workdir")
     # A fresh and a restored state (and the hyperparameters) reach the jitted step with the
-    # same committed sharding, or the first step after a resume compiles again; the restore
-    # reads into the target's sharding (across processes: every process its devices' copy).
-    replicated = NamedSharding(mesh if mesh is not None else make_mesh(devices[:1]), P())
-    hp = distributed.replicate(hp, replicated)
+    # same committed sharding (``place``), or the first step after a resume compiles
+    # again; the restore reads into the target's sharding (across processes: every process
+    # its devices' copy).
+    _, mesh, steps = compiled_steps(cfg, total_steps, devices)
     session = Session(
         cfg=cfg,
         workdir=workdir,
         ds=ds,
         ckpt=Checkpointer(workdir, max_to_keep=tc.keep_checkpoints),
         selection=selection,
-        steps={s: bound_step(s, hp, mesh) for s in STAGES},
+        steps=steps,
         batches=train_batch,
         validate_fn=evaluate_params,
         mesh=mesh,
@@ -200,13 +196,13 @@ def _train(
         reading={} if readers == 1 else {"num_readers": readers, "reader_index": reader_index},
         readers=readers,
         total_steps=total_steps,
-        state=distributed.replicate(state, replicated),
+        state=place(state, devices),
         t_start=t_start,
     )
     try:
         if resume:
             session.resume()
-        session.state = distributed.replicate(session.state, replicated)
+        session.state = place(session.state, devices)
         session.step = int(session.state.step)
         session.log = open_log(workdir, tensorboard=tc.tensorboard, primary=primary)
         session.bar = open_progress(total_steps, session.step, show=progress and primary)

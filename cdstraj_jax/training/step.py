@@ -309,13 +309,28 @@ def train_step(stage: str, mesh: Mesh | None = None):
     return staged
 
 
+def replicated(devices: tuple) -> NamedSharding:
+    """Where a run's state and hyperparameters live: replicated over the mesh of ``devices``
+    (a mesh of one device on one device). A fresh, a restored and a placed state all reach
+    the jitted step with this one committed sharding, so they share its compilation; an
+    unplaced state would compile the step again."""
+    return NamedSharding(make_mesh(devices), P())
+
+
+def place(tree, devices: tuple):
+    """``tree`` (a :class:`TrainState` or :class:`Hyperparams`) placed as the training loop
+    and :func:`compiled_steps`' steps hold it (:func:`replicated`)."""
+    return distributed.replicate(tree, replicated(devices))
+
+
 def compiled_steps(cfg: Config, total_steps: int, devices: tuple) -> tuple:
     """``(optimizer, mesh, {stage: step})`` of a run: its optimizer, its mesh (None on one
-    device) and each stage's :func:`train_step` bound to the run's :func:`hyperparams`, as
-    ``step(state, batch, base_key)``. The compiled steps are shared by every config of the
-    same structure."""
+    device) and each stage's :func:`train_step` bound to the run's :func:`hyperparams`
+    (placed with :func:`replicated`), as ``step(state, batch, base_key)`` of a state placed
+    by :func:`place`. The compiled steps are shared by every config of the same
+    structure, and with the training loop's."""
     mesh = make_mesh(devices) if len(devices) > 1 else None
-    hp = hyperparams(cfg, total_steps)
+    hp = place(hyperparams(cfg, total_steps), devices)
     return optimizer(hp), mesh, {s: bound_step(s, hp, mesh) for s in STAGES}
 
 
