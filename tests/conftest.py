@@ -37,22 +37,28 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
 os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 * 2**30)
 # LLVM's optimisation of the generated CPU code is about half of a train step's compile time
 # (docs/benchmarks.md) and none of its meaning: the tests check what programs compute, not how
-# fast, so they compile at level 0 (benchmarks and training keep XLA's default). Workers
-# inherit the flag already set; it is added once.
-_LEVEL0 = "--xla_backend_optimization_level=0"
-if _LEVEL0 not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_LEVEL0}"
+# fast, so they compile at level 0. XLA's MLIR fusion emitters took about half of what was
+# left (the tiny train step: 11-12 s at level 0, 4-7 s with its classic elemental emitters,
+# the same loss to every digit), so the tests use the classic ones. Benchmarks and training
+# keep XLA's defaults. Workers inherit the flags already set; each is added once.
+for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}"
 
-# The slowest files (each 30-180 s of a worker's time, most of it compiling), longest first.
-# xdist hands the two workers whole files in collection order (``--dist loadfile`` with
-# ``--no-loadscope-reorder``, in addopts), so starting with these lets the many short files
-# fill in around them and the workers finish together; in xdist's own order (most tests
-# first) the long files with few tests came last and one worker idled for minutes.
+# The slowest files (each 30-180 s of a worker's time, most of it compiling), first. xdist
+# hands the two workers whole files in collection order (``--dist loadfile`` with
+# ``--no-loadscope-reorder``, in addopts), two to each at the start: the first and third to
+# one worker, the second and fourth to the other. Starting with these lets the many short
+# files fill in around them and the workers finish together; in xdist's own order (most
+# tests first) the long files with few tests came last and one worker idled for minutes.
+# test_evaluation_run.py trains the tiny config as test_training.py's first test does, so it
+# comes after test_models.py on the second worker: by then the first worker has cached that
+# train step and its predictions, which the two workers otherwise compiled side by side.
 SLOWEST_FIRST = (
     "test_training.py",
-    "test_evaluation_run.py",
     "test_models.py",
     "test_distributed.py",
+    "test_evaluation_run.py",
     "test_crossval.py",
     "test_diffusion_sampling.py",
     "test_train_compiles.py",
