@@ -47,13 +47,13 @@ for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitte
 
 # The slowest files (each 30-180 s of a worker's time, most of it compiling), first. xdist
 # hands the two workers whole files in collection order (``--dist loadfile`` with
-# ``--no-loadscope-reorder``, in addopts), two to each at the start: the first and third to
-# one worker, the second and fourth to the other. Starting with these lets the many short
-# files fill in around them and the workers finish together; in xdist's own order (most
-# tests first) the long files with few tests came last and one worker idled for minutes.
-# test_evaluation_run.py trains the tiny config as test_training.py's first test does, so it
-# comes after test_models.py on the second worker: by then the first worker has cached that
-# train step and its predictions, which the two workers otherwise compiled side by side.
+# ``--no-loadscope-reorder``, in addopts): at the start the first and fourth to one worker,
+# the second and third to the other, then the next file to whichever is free. Starting with
+# these lets the many short files fill in around them and the workers finish together; in
+# xdist's own order (most tests first) the long files with few tests came last and one worker
+# idled for minutes. test_evaluation_run.py trains the tiny config as test_training.py's
+# first test does, so it is fourth: on the same worker, it reuses that compiled train step
+# and its predictions, which the two workers otherwise compiled side by side.
 SLOWEST_FIRST = (
     "test_training.py",
     "test_models.py",
