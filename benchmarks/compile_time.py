@@ -2,7 +2,7 @@
 
 Usage:
     python benchmarks/compile_time.py [--config configs/demo.py] [--set KEY=VALUE ...]
-        [--batch 16] [--xla-opt-level 0] [--json]
+        [--batch 16] [--xla-opt-level 0] [--classic-emitters] [--json]
 
 Each piece is lowered and compiled on its own with ``jax.jit(...).lower(...).compile()``, with
 no persistent compilation cache, on one batch of the bundled SUMO data windowed with the
@@ -16,7 +16,9 @@ config's data section:
   + optimizer + moving average when ``train.ema_decay`` is set), donated.
 
 For each: seconds to trace and lower, seconds to compile, and the compiled HLO's instruction
-and ``while`` counts. ``--xla-opt-level 0`` compiles as the tests do (``tests/conftest.py``).
+and ``while`` counts. ``--xla-opt-level 0 --classic-emitters`` compiles as the tests do
+(``tests/conftest.py``): LLVM's optimisation off, and XLA's classic elemental CPU emitters in
+place of its MLIR fusion emitters (``--xla_cpu_use_fusion_emitters=false``).
 """
 
 from __future__ import annotations
@@ -39,6 +41,11 @@ def parse_args(argv=None):
         choices=(0, 1, 2, 3),
         help="XLA's backend optimisation level (default: XLA's own)",
     )
+    p.add_argument(
+        "--classic-emitters",
+        action="store_true",
+        help="XLA's classic CPU emitters instead of its MLIR fusion emitters (as the tests)",
+    )
     p.add_argument("--json", action="store_true")
     return p.parse_args(argv)
 
@@ -52,9 +59,13 @@ def hlo_counts(compiled) -> tuple[int, int]:
 
 def main(argv=None):
     args = parse_args(argv)
+    flags = []
     if args.xla_opt_level is not None:
-        flag = f"--xla_backend_optimization_level={args.xla_opt_level}"
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}"
+        flags.append(f"--xla_backend_optimization_level={args.xla_opt_level}")
+    if args.classic_emitters:
+        flags.append("--xla_cpu_use_fusion_emitters=false")
+    if flags:
+        os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
     os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)  # every compile is measured cold
 
     import jax
@@ -114,6 +125,7 @@ def main(argv=None):
         "param_leaves": len(jax.tree.leaves(state.params)),
         "batch": args.batch,
         "xla_opt_level": args.xla_opt_level,
+        "classic_emitters": args.classic_emitters,
         "jax": jax.__version__,
     }
     if args.json:
