@@ -55,8 +55,9 @@ def step_rate(ds, cfg, steps: int) -> tuple[float, float]:
 
     from cdstraj_jax.training import loop
 
-    opt, mesh, fns = loop.compiled_steps(cfg, 1000, tuple(jax.devices()))
-    state = jax.device_put(loop.init_state(cfg, opt), jax.devices()[0])
+    devices = tuple(jax.devices())
+    opt, mesh, fns = loop.compiled_steps(cfg, 1000, devices)
+    state = loop.place(loop.init_state(cfg, opt), devices)  # as the loop holds it
     batches = [
         loop._device_batch(b, mesh) for _, b in itertools.islice(loop.train_batch(ds, cfg, 0), 4)
     ]
