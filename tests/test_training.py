@@ -72,10 +72,13 @@ def test_resume_ends_with_the_same_parameters(tmp_path, samples):
     assert part["status"] == "interrupted" and part["step"] == 5
     _, at5 = restore_last(tmp_path / "b", CFG)
     assert at5["step"] == 5 and 0 < at5["train_s"] <= part["train_s"]
+    traces = loop.TRACE_COUNTS["train_step"]
     t0 = time.perf_counter()
     again = loop.train(CFG, tmp_path / "b", samples, progress=False, resume=True)
     resumed_s = time.perf_counter() - t0
     assert again["step"] == full["step"]
+    # The restored state reaches the step placed as a fresh one: nothing is traced again.
+    assert loop.TRACE_COUNTS["train_step"] == traces
     # The wall time counts both sessions: the first up to the checkpoint resumed from.
     assert resumed_s < again["train_s"] <= at5["train_s"] + resumed_s
     a, _ = restore_last(tmp_path / "a", CFG)
