@@ -59,11 +59,9 @@ from cdstraj_jax.training.state import ema_decay_at, ema_update, init_state
 from cdstraj_jax.training.step import (
     TRACE_COUNTS,
     compiled_steps,
-    hyperparams,
     make_loss_fn,
     make_optimizer,
     make_train_step,
-    optimizer,
     place,
 )
 
@@ -170,18 +168,17 @@ def _train(
     reader_index = jax.process_index() if jax.process_count() > 1 else None
     epochs = tc.mse_epochs + tc.nll_epochs
     total_steps = epochs * ds.num_batches("train", tc.batch_size, num_readers=readers)
-    hp = hyperparams(cfg, total_steps)
-    state = init_state(cfg, optimizer(hp))  # the structure to restore into, too
+    opt, mesh, steps = compiled_steps(cfg, total_steps, devices)
+    state = init_state(cfg, opt)  # the structure to restore into, too
     if tc.init_from is not None and not resume:
-        state = init_from_run(state, optimizer(hp), tc.init_from, tc.init_from_checkpoint)
+        state = init_from_run(state, opt, tc.init_from, tc.init_from_checkpoint)
     prepare_workdir(workdir, cfg, resume=resume, write_config=primary)
     # Every process has checked the workdir before any makes its checkpoint directories.
     distributed.barrier("cdstraj:prepare_workdir")
-    # A fresh and a restored state (and the hyperparameters) reach the jitted step with the
-    # same committed sharding (``place``), or the first step after a resume compiles
-    # again; the restore reads into the target's sharding (across processes: every process
-    # its devices' copy).
-    _, mesh, steps = compiled_steps(cfg, total_steps, devices)
+    # A fresh and a restored state (and the hyperparameters, which compiled_steps placed)
+    # reach the jitted step with the same committed sharding (``place``), or the first step
+    # after a resume compiles again; the restore reads into the target's sharding (across
+    # processes: every process its devices' copy).
     session = Session(
         cfg=cfg,
         workdir=workdir,
